@@ -1,0 +1,297 @@
+"""Compiled kernels for the foam-hand energy: Neo-Hookean tets, tendons, assembly.
+
+Everything here works on flat float64 arrays so that numba can compile it; the
+:class:`foamlab.Simulator` wraps these kernels in a friendly API.
+
+The energy is the paper's (Section V-A)
+
+    E = E_foam + E_contractile + E_pins (+ gravity and external loads)
+
+with, per linear tetrahedron of rest volume V and deformation gradient F = Ds Dm^-1,
+
+    W(F) = mu/2 (tr(F^T F) - 3) - mu ln J + lambda/2 (ln J)^2,   J = det F,
+
+and, per tendon (a polyline through mesh nodes with current length l(x)),
+
+    E_t = k_t/2 max(0, l(x) - l_c)^2,   l_c = l_0 (1 - alpha).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "rest_shape_operators",
+    "elastic_energy",
+    "elastic_gradient_hessian",
+    "tendon_terms",
+    "scatter_add",
+]
+
+
+def rest_shape_operators(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse rest edge matrices Dm^-1 (n_tets, 3, 3) and signed rest volumes (n_tets,).
+
+    Example
+    -------
+    >>> X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    >>> Dm_inv, vol = rest_shape_operators(X, np.array([[0, 1, 2, 3]]))
+    >>> float(vol[0])
+    0.16666666666666666
+    """
+    X = nodes[tets]                                   # (n_tets, 4, 3)
+    Dm = np.transpose(X[:, 1:] - X[:, :1], (0, 2, 1))  # columns are edge vectors
+    det = np.linalg.det(Dm)
+    vol = det / 6.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Dm_inv = np.linalg.inv(np.where(np.abs(det)[:, None, None] > 0, Dm, np.eye(3)))
+    return np.ascontiguousarray(Dm_inv), vol
+
+
+@njit(cache=True, inline="always")
+def _deformation_gradient(x, tet, Dm_inv, F):
+    """F = Ds Dm^-1 written into F (no allocation: this runs per element)."""
+    a0, a1, a2, a3 = tet[0], tet[1], tet[2], tet[3]
+    for i in range(3):
+        x0 = x[a0, i]
+        d1 = x[a1, i] - x0
+        d2 = x[a2, i] - x0
+        d3 = x[a3, i] - x0
+        for j in range(3):
+            F[i, j] = d1 * Dm_inv[0, j] + d2 * Dm_inv[1, j] + d3 * Dm_inv[2, j]
+
+
+@njit(cache=True, inline="always")
+def _det3(F):
+    return (F[0, 0] * (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1])
+            - F[0, 1] * (F[1, 0] * F[2, 2] - F[1, 2] * F[2, 0])
+            + F[0, 2] * (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]))
+
+
+@njit(cache=True, inline="always")
+def _inv_transpose(F, J, C):
+    """F^-T (cofactor matrix / J) written into C."""
+    r = 1.0 / J
+    C[0, 0] = (F[1, 1] * F[2, 2] - F[1, 2] * F[2, 1]) * r
+    C[0, 1] = (F[1, 2] * F[2, 0] - F[1, 0] * F[2, 2]) * r
+    C[0, 2] = (F[1, 0] * F[2, 1] - F[1, 1] * F[2, 0]) * r
+    C[1, 0] = (F[0, 2] * F[2, 1] - F[0, 1] * F[2, 2]) * r
+    C[1, 1] = (F[0, 0] * F[2, 2] - F[0, 2] * F[2, 0]) * r
+    C[1, 2] = (F[0, 1] * F[2, 0] - F[0, 0] * F[2, 1]) * r
+    C[2, 0] = (F[0, 1] * F[1, 2] - F[0, 2] * F[1, 1]) * r
+    C[2, 1] = (F[0, 2] * F[1, 0] - F[0, 0] * F[1, 2]) * r
+    C[2, 2] = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * r
+
+
+@njit(cache=True)
+def elastic_energy(x, tets, Dm_inv, vol, mu, lam):
+    """Total Neo-Hookean energy, or +inf if any element is inverted (J <= 0)."""
+    total = 0.0
+    F = np.empty((3, 3))
+    for e in range(tets.shape[0]):
+        _deformation_gradient(x, tets[e], Dm_inv[e], F)
+        J = _det3(F)
+        if J <= 0.0:
+            return np.inf
+        I1 = 0.0
+        for i in range(3):
+            for j in range(3):
+                I1 += F[i, j] * F[i, j]
+        logJ = np.log(J)
+        total += vol[e] * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+    return total
+
+
+@njit(cache=True, inline="always")
+def _shape_gradients(Dm_inv, g):
+    """Rows g_a with dF/dx_a = e_i g_a^T (a = 0..3), written into g."""
+    for j in range(3):
+        g[1, j] = Dm_inv[0, j]
+        g[2, j] = Dm_inv[1, j]
+        g[3, j] = Dm_inv[2, j]
+        g[0, j] = -(Dm_inv[0, j] + Dm_inv[1, j] + Dm_inv[2, j])
+
+
+@njit(cache=True)
+def _project_psd(H):
+    w, Q = np.linalg.eigh(H)
+    for k in range(w.shape[0]):
+        if w[k] < 0.0:
+            w[k] = 0.0
+    return (Q * w) @ Q.T
+
+
+@njit(cache=True)
+def _project_element(He, F, g, V, mu, lam, c):
+    """Clamp the negative eigenvalues of the stress derivative dP/dF to zero, in place.
+
+    In the SVD frame F = U S V^T the Neo-Hookean dP/dF = mu I + lambda f f^T + c T
+    (f = vec F^-T, T(dF) = F^-T dF^T F^-T) has, for c > 0 and lambda >= 0, only
+    three possibly negative eigenvalues: the twist modes Q_ij = U (e_i e_j^T -
+    e_j e_i^T) V^T / sqrt 2 with eigenvalue mu - c / (s_i s_j). Removing them is a
+    rank-one update of the element Hessian each; other cases use a dense eigh.
+    """
+    if c <= 0.0 or lam < 0.0:
+        He[:, :] = _project_psd(He)
+        return
+    U, S, Vt = np.linalg.svd(F)
+    for i in range(3):
+        for j in range(i + 1, 3):
+            ev = mu - c / (S[i] * S[j])
+            if ev >= 0.0:
+                continue
+            Q = np.empty((3, 3))
+            for r in range(3):
+                for q in range(3):
+                    Q[r, q] = (U[r, i] * Vt[j, q] - U[r, j] * Vt[i, q]) / np.sqrt(2.0)
+            w = np.empty(12)
+            for a in range(4):
+                for r in range(3):
+                    w[3 * a + r] = Q[r, 0] * g[a, 0] + Q[r, 1] * g[a, 1] + Q[r, 2] * g[a, 2]
+            for r in range(12):
+                for q in range(12):
+                    He[r, q] -= V * ev * w[r] * w[q]
+
+
+@njit(cache=True)
+def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, want_hess, project):
+    """Energy; adds the gradient into ``grad`` (n_nodes, 3) and, with ``want_hess``,
+    the element Hessians into the sparse matrix values ``data``: entry (r, c) of
+    element e goes to ``data[slots[144 e + 12 r + c]]`` (skipped where the slot is -1,
+    i.e. in the lower triangle). Returns +inf (and stops) if an element is inverted.
+
+    With dF = sum_a dx_a g_a^T, h_a = F^-T g_a and c = mu - lambda ln J, the exact
+    Neo-Hookean Hessian block between element nodes a and b is
+
+        V [ mu (g_a . g_b) I + lambda h_a h_b^T + c h_b h_a^T ],
+
+    a few dozen flops per block instead of a 9x9 tensor contraction. With
+    ``project`` the element Hessian is clamped to positive semi-definite (slow path,
+    used only when the exact global Hessian is not positive definite).
+    """
+    total = 0.0
+    F = np.empty((3, 3))
+    FinvT = np.empty((3, 3))
+    g = np.empty((4, 3))
+    h = np.empty((4, 3))
+    He = np.empty((12, 12))
+    for e in range(tets.shape[0]):
+        tet = tets[e]
+        _deformation_gradient(x, tet, Dm_inv[e], F)
+        J = _det3(F)
+        if J <= 0.0:
+            return np.inf
+        _inv_transpose(F, J, FinvT)
+        logJ = np.log(J)
+        I1 = 0.0
+        for i in range(3):
+            for j in range(3):
+                I1 += F[i, j] * F[i, j]
+        V = vol[e]
+        total += V * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        _shape_gradients(Dm_inv[e], g)
+        # first Piola-Kirchhoff stress P = mu (F - F^-T) + lambda ln J F^-T; the force
+        # on node a is V P g_a, and P g_a = mu F g_a + (lambda ln J - mu) h_a
+        s_ = lam * logJ - mu
+        for a in range(4):
+            node = tet[a]
+            for i in range(3):
+                ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
+                fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
+                h[a, i] = ha
+                grad[node, i] += V * (mu * fa + s_ * ha)
+        if not want_hess:
+            continue
+        c = mu - lam * logJ
+        for a in range(4):
+            for b in range(4):
+                gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
+                for i in range(3):
+                    for k in range(3):
+                        v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
+                        if i == k:
+                            v += gg
+                        He[3 * a + i, 3 * b + k] = V * v
+        if project:
+            _project_element(He, F, g, V, mu, lam, c)
+        base = 144 * e
+        for r in range(12):
+            for q in range(12):
+                slot = slots[base + 12 * r + q]
+                if slot >= 0:
+                    data[slot] += He[r, q]
+    return total
+
+
+@njit(cache=True)
+def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, hess_out, want_hess):
+    """Unilateral tendon springs. Returns (energy, lengths); adds into ``grad``.
+
+    Tendon t runs through ``path_nodes[path_ptr[t]:path_ptr[t+1]]``. With
+    ``want_hess`` its dense Hessian block (3m x 3m for m path nodes, row-major) is
+    written to ``hess_out``, the blocks of all tendons one after another; a slack
+    tendon writes zeros so that the sparsity pattern never changes. The block is
+    k (dl/dx)(dl/dx)^T + k (l - l_c) d2l/dx2, positive semi-definite while taut.
+    """
+    n_t = rest_lengths.shape[0]
+    lengths = np.zeros(n_t)
+    energy = 0.0
+    off = 0
+    for t in range(n_t):
+        s, f = path_ptr[t], path_ptr[t + 1]
+        m = f - s
+        dl = np.zeros((m, 3))
+        seg_len = np.empty(m - 1)
+        u = np.empty((m - 1, 3))
+        length = 0.0
+        for q in range(m - 1):
+            a, b = path_nodes[s + q], path_nodes[s + q + 1]
+            d0 = x[b, 0] - x[a, 0]
+            d1 = x[b, 1] - x[a, 1]
+            d2 = x[b, 2] - x[a, 2]
+            L = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            seg_len[q] = L
+            length += L
+            u[q, 0], u[q, 1], u[q, 2] = d0 / L, d1 / L, d2 / L
+            for i in range(3):
+                dl[q, i] -= u[q, i]
+                dl[q + 1, i] += u[q, i]
+        lengths[t] = length
+        lc = rest_lengths[t] * (1.0 - activations[t])
+        stretch = length - lc
+        size = 3 * m
+        if stretch > 0.0:
+            energy += 0.5 * k * stretch * stretch
+            for q in range(m):
+                node = path_nodes[s + q]
+                for i in range(3):
+                    grad[node, i] += k * stretch * dl[q, i]
+        if want_hess:
+            block = hess_out[off:off + size * size].reshape((size, size))
+            block[:, :] = 0.0
+            if stretch > 0.0:
+                flat = dl.ravel()
+                for r in range(size):
+                    for c in range(size):
+                        block[r, c] = k * flat[r] * flat[c]
+                for q in range(m - 1):
+                    coef = k * stretch / seg_len[q]
+                    for i in range(3):
+                        for j in range(3):
+                            v = coef * ((1.0 if i == j else 0.0) - u[q, i] * u[q, j])
+                            block[3 * q + i, 3 * q + j] += v
+                            block[3 * (q + 1) + i, 3 * (q + 1) + j] += v
+                            block[3 * q + i, 3 * (q + 1) + j] -= v
+                            block[3 * (q + 1) + i, 3 * q + j] -= v
+        off += size * size
+    return energy, lengths
+
+
+@njit(cache=True)
+def scatter_add(values, target_index, out):
+    """out[target_index[i]] += values[i]; entries with a negative target (the lower
+    triangle of a symmetric matrix) are skipped."""
+    for i in range(values.shape[0]):
+        t = target_index[i]
+        if t >= 0:
+            out[t] += values[i]

@@ -1,0 +1,280 @@
+"""The :class:`Hand`: a tet mesh of the foam with pins, tendon routings and fingertips.
+
+A hand is stored as two files side by side (see ``data/README.md``):
+
+- ``NAME.json``: human-readable header: format version, units, metadata, pinned
+  nodes, tendon routings (ordered node paths) and fingertips (node sets);
+- ``NAME.npz``: the arrays ``nodes`` (n, 3) float64 in metres, ``tets`` (m, 4) int
+  and ``faces`` (k, 3) int (outward-oriented surface triangles).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["Hand", "boundary_faces"]
+
+FORMAT = "foamlab-hand"
+FORMAT_VERSION = 1
+
+
+def boundary_faces(tets: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
+    """Surface triangles of a tet mesh: faces used by exactly one tet, wound so that
+    their normals point out of the solid (for positively oriented tets).
+
+    Example
+    -------
+    >>> boundary_faces(np.array([[0, 1, 2, 3]])).shape
+    (4, 3)
+    """
+    tets = np.asarray(tets)
+    # faces opposite vertex 0..3, wound outward for a tet with positive volume
+    local = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])
+    faces = tets[:, local].reshape(-1, 3)
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return np.ascontiguousarray(faces[counts[inverse.ravel()] == 1])
+
+
+def _index_array(value, name: str, n_nodes: int, *, min_size: int = 1) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be a 1-D sequence of node indices, got shape {arr.shape}")
+    if arr.size < min_size:
+        raise ValueError(f"{name} must name at least {min_size} node(s), got {arr.size}")
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        if not np.all(np.isfinite(arr)) or np.any(arr != np.round(arr)):
+            raise ValueError(f"{name} must hold integer node indices, got {arr[:5]}...")
+        arr = arr.astype(np.int64)
+    arr = arr.astype(np.int64)
+    bad = arr[(arr < 0) | (arr >= n_nodes)]
+    if bad.size:
+        raise ValueError(f"{name} names node(s) {bad[:8].tolist()} that do not exist "
+                         f"(the mesh has nodes 0..{n_nodes - 1})")
+    return arr
+
+
+class Hand:
+    """A foam hand: nodes (m), tets, surface faces, pins, tendons, fingertips.
+
+    Build one with :meth:`from_arrays`, :meth:`load`, or :mod:`foamlab.hands`.
+
+    Attributes
+    ----------
+    nodes : (n_nodes, 3) float array, rest positions in metres
+    tets : (n_tets, 4) int array, positively oriented linear tetrahedra
+    faces : (n_faces, 3) int array, outward surface triangles
+    pins : (n_pins,) int array, nodes held to their rest position by stiff springs
+    tendons : dict name -> (m_i,) int array, the ordered node path of each tendon
+    fingertips : dict name -> int array, the node set whose mean is the fingertip
+    metadata : dict, free-form (units, provenance, ...)
+
+    Example
+    -------
+    >>> import foamlab
+    >>> hand = foamlab.hands.four_finger()
+    >>> hand.n_tendons, len(hand.fingertips)
+    (10, 4)
+    """
+
+    def __init__(self, nodes, tets, faces, pins, tendons, fingertips, metadata):
+        self.nodes = nodes
+        self.tets = tets
+        self.faces = faces
+        self.pins = pins
+        self.tendons = tendons
+        self.fingertips = fingertips
+        self.metadata = metadata
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def from_arrays(cls, nodes, tets, pins, tendons=None, fingertips=None, *, faces=None,
+                    metadata=None, fix_orientation: bool = False) -> "Hand":
+        """Build and validate a hand from plain arrays.
+
+        Parameters
+        ----------
+        nodes : (n, 3) rest positions in metres.
+        tets : (m, 4) node indices of linear tetrahedra (positive volume).
+        pins : node indices held in place (at least three, not collinear).
+        tendons : {name: node path}, each path at least two nodes long.
+        fingertips : {name: node indices}; a fingertip is the mean of its nodes.
+        faces : optional surface triangles; computed from the tets when omitted.
+        fix_orientation : reorder the nodes of negatively oriented tets instead of
+            rejecting them.
+
+        Raises
+        ------
+        ValueError
+            naming the problem: NaNs, wrong shapes, indices out of range,
+            inverted or degenerate tets, unused nodes, too few pins, bad tendons.
+
+        Example
+        -------
+        >>> X = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.]]) * 0.01
+        >>> h = Hand.from_arrays(X, [[0, 1, 2, 3]], pins=[0, 1, 2],
+        ...                      tendons={"t": [0, 3]}, fingertips={"tip": [3]})
+        >>> h.n_nodes, h.n_tets, h.n_tendons
+        (4, 1, 1)
+        """
+        nodes = np.asarray(nodes, dtype=float)
+        if nodes.ndim != 2 or nodes.shape[1] != 3 or nodes.shape[0] < 4:
+            raise ValueError(f"nodes must be an (n >= 4, 3) array of positions in metres, "
+                             f"got shape {nodes.shape}")
+        if not np.all(np.isfinite(nodes)):
+            bad = np.unique(np.nonzero(~np.isfinite(nodes))[0])
+            raise ValueError(f"nodes contain NaN or infinite coordinates at node(s) {bad[:8].tolist()}")
+        n = nodes.shape[0]
+        tets = np.asarray(tets)
+        if tets.ndim != 2 or tets.shape[1] != 4 or tets.shape[0] < 1:
+            raise ValueError(f"tets must be an (m >= 1, 4) array of node indices, got shape {tets.shape}")
+        tets = _index_array(tets.ravel(), "tets", n).reshape(-1, 4)
+        repeated = np.nonzero((np.sort(tets, axis=1)[:, 1:] == np.sort(tets, axis=1)[:, :-1]).any(axis=1))[0]
+        if repeated.size:
+            raise ValueError(f"degenerate tets {repeated[:8].tolist()}: a tet uses the same node twice")
+        vol = _signed_volumes(nodes, tets)
+        scale = np.ptp(nodes, axis=0).max()
+        tiny = np.abs(vol) <= 1e-12 * scale ** 3
+        if tiny.any():
+            raise ValueError(f"degenerate tets {np.nonzero(tiny)[0][:8].tolist()}: zero volume "
+                             f"(flat or collapsed elements)")
+        if (vol < 0).any():
+            if not fix_orientation:
+                raise ValueError(f"inverted tets {np.nonzero(vol < 0)[0][:8].tolist()} "
+                                 f"({int((vol < 0).sum())} in all) have negative volume; "
+                                 f"pass fix_orientation=True to reorder their nodes")
+            tets = tets.copy()
+            tets[vol < 0] = tets[vol < 0][:, [0, 2, 1, 3]]
+        used = np.zeros(n, bool)
+        used[tets.ravel()] = True
+        if not used.all():
+            raise ValueError(f"node(s) {np.nonzero(~used)[0][:8].tolist()} belong to no tet; "
+                             f"remove unused nodes")
+        pins = np.unique(_index_array(pins, "pins", n, min_size=3))
+        centred = nodes[pins] - nodes[pins].mean(axis=0)
+        if pins.size < 3 or np.linalg.matrix_rank(centred, tol=1e-9 * scale) < 2:
+            raise ValueError("pins must hold at least three nodes that are not on one line; "
+                             "otherwise the hand can rotate freely")
+        tendons = dict(tendons or {})
+        clean_tendons = {}
+        for name, path in tendons.items():
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"tendon names must be non-empty strings, got {name!r}")
+            path = _index_array(path, f"tendon {name!r}", n, min_size=2)
+            if np.any(path[1:] == path[:-1]):
+                raise ValueError(f"tendon {name!r} repeats a node twice in a row "
+                                 f"(zero-length segment)")
+            seg = np.linalg.norm(np.diff(nodes[path], axis=0), axis=1)
+            if np.any(seg <= 1e-9 * scale):
+                raise ValueError(f"tendon {name!r} has a zero-length segment "
+                                 f"(two path nodes at the same position)")
+            clean_tendons[name] = path
+        fingertips = dict(fingertips or {})
+        clean_tips = {}
+        for name, idx in fingertips.items():
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"fingertip names must be non-empty strings, got {name!r}")
+            clean_tips[name] = np.unique(_index_array(idx, f"fingertip {name!r}", n))
+        if faces is None:
+            faces = boundary_faces(tets)
+        else:
+            faces = _index_array(np.asarray(faces).ravel(), "faces", n).reshape(-1, 3)
+        return cls(nodes, np.ascontiguousarray(tets), faces, pins, clean_tendons, clean_tips,
+                   dict(metadata or {}))
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def n_nodes(self) -> int:
+        return int(self.nodes.shape[0])
+
+    @property
+    def n_tets(self) -> int:
+        return int(self.tets.shape[0])
+
+    @property
+    def n_tendons(self) -> int:
+        return len(self.tendons)
+
+    @property
+    def n_fingers(self) -> int:
+        return len(self.fingertips)
+
+    @property
+    def tendon_names(self) -> list[str]:
+        return list(self.tendons)
+
+    @property
+    def fingertip_names(self) -> list[str]:
+        return list(self.fingertips)
+
+    @property
+    def tendon_rest_lengths(self) -> np.ndarray:
+        """l_0 of each tendon: the sum of its segment lengths in the rest mesh (m)."""
+        return np.array([np.linalg.norm(np.diff(self.nodes[p], axis=0), axis=1).sum()
+                         for p in self.tendons.values()])
+
+    @property
+    def volume(self) -> float:
+        """Rest volume of the foam in m^3."""
+        return float(_signed_volumes(self.nodes, self.tets).sum())
+
+    def rest_fingertips(self) -> np.ndarray:
+        """Fingertip positions (n_fingers, 3) of the undeformed hand."""
+        return np.array([self.nodes[i].mean(axis=0) for i in self.fingertips.values()])
+
+    def __repr__(self) -> str:
+        name = self.metadata.get("name", "hand")
+        return (f"<Hand {name!r}: {self.n_nodes} nodes, {self.n_tets} tets, "
+                f"{self.n_tendons} tendons, {self.n_fingers} fingertips, {self.pins.size} pins>")
+
+    # ------------------------------------------------------------------- storage
+    def save(self, path) -> Path:
+        """Write ``NAME.json`` and ``NAME.npz`` (see module docstring); returns the JSON path."""
+        path = Path(path)
+        stem = path.with_suffix("") if path.suffix in (".json", ".npz") else path
+        json_path, npz_path = stem.with_suffix(".json"), stem.with_suffix(".npz")
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        header = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "units": "SI (metres)",
+            "arrays": npz_path.name,
+            "n_nodes": self.n_nodes,
+            "n_tets": self.n_tets,
+            "metadata": self.metadata,
+            "pins": self.pins.tolist(),
+            "tendons": {k: v.tolist() for k, v in self.tendons.items()},
+            "fingertips": {k: v.tolist() for k, v in self.fingertips.items()},
+        }
+        np.savez_compressed(npz_path, nodes=self.nodes, tets=self.tets.astype(np.int32),
+                            faces=self.faces.astype(np.int32))
+        json_path.write_text(json.dumps(header, indent=1))
+        return json_path
+
+    @classmethod
+    def load(cls, path) -> "Hand":
+        """Read a hand written by :meth:`save` (give the .json or the .npz path)."""
+        path = Path(path)
+        stem = path.with_suffix("") if path.suffix in (".json", ".npz") else path
+        json_path = stem.with_suffix(".json")
+        if not json_path.exists():
+            raise FileNotFoundError(f"no hand file {json_path}")
+        header = json.loads(json_path.read_text())
+        if header.get("format") != FORMAT:
+            raise ValueError(f"{json_path} is not a foamlab hand file (format={header.get('format')!r})")
+        if header.get("version", 0) > FORMAT_VERSION:
+            raise ValueError(f"{json_path} has format version {header['version']}, newer than "
+                             f"this foamlab reads ({FORMAT_VERSION}); upgrade foamlab")
+        with np.load(json_path.parent / header["arrays"]) as arrays:
+            nodes, tets, faces = arrays["nodes"], arrays["tets"], arrays["faces"]
+        return cls.from_arrays(nodes, tets, pins=header["pins"], tendons=header["tendons"],
+                               fingertips=header["fingertips"], faces=faces,
+                               metadata=header.get("metadata", {}))
+
+
+def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    X = nodes[tets]
+    e = X[:, 1:] - X[:, :1]
+    return np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0

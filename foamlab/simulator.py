@@ -1,0 +1,660 @@
+"""Static equilibrium of a tendon-driven foam hand (paper Section V-A).
+
+:class:`Simulator` minimises the total energy
+
+    E(x) = E_foam + E_contractile + E_pins - sum_i (m_i g + f_i) . x_i
+
+over the node positions x with Newton's method, as the paper does. The Hessian's
+sparsity pattern and its fill-reducing symbolic analysis are computed once per hand;
+every Newton step only refills numbers and refactors (QDLDL, an LDL^T factorisation).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import qdldl
+import scipy.sparse as sp
+
+from . import fem
+from .hand import Hand
+from .material import Material
+
+__all__ = ["Simulator", "SolveResult", "SolverError",
+           "DEFAULT_TENDON_STIFFNESS", "DEFAULT_PIN_STIFFNESS", "DEFAULT_FORCE_TOL"]
+
+#: Tendon spring constant k_t in N/m. About ten times the axial stiffness of a
+#: 16 mm foam finger (E A / L ~ 1e4 N/m at Table I's E), so a taut tendon stays
+#: within a few per cent of its contracted length while Newton still converges fast.
+DEFAULT_TENDON_STIFFNESS = 1.0e5
+#: Pin spring constant k_p in N/m: ~50x the local stiffness E h of a 5 mm element.
+DEFAULT_PIN_STIFFNESS = 1.0e6
+#: Convergence: the largest net force on any node, |dE/dx_i|, below this (N).
+DEFAULT_FORCE_TOL = 1.0e-6
+
+
+class SolverError(RuntimeError):
+    """Raised in strict mode when the equilibrium solve does not converge."""
+
+
+@dataclass
+class SolveResult:
+    """An equilibrium (or the best state reached) of :meth:`Simulator.solve`.
+
+    ``fingertips`` is (n_fingers, 3) in metres, in ``hand.fingertips`` order;
+    ``fingertips.ravel()`` matches the rows of :meth:`Simulator.fingertip_jacobian`.
+    ``residual`` is the largest nodal force imbalance |dE/dx_i| in N; the solve
+    converged when it is below the simulator's ``force_tol``.
+    """
+
+    x: np.ndarray
+    activations: np.ndarray
+    forces: np.ndarray | None
+    fingertips: np.ndarray
+    converged: bool
+    iterations: int
+    energy: float
+    residual: float
+    tendon_lengths: np.ndarray
+    tendon_tensions: np.ndarray
+    message: str = ""
+    factorizations: int = 0
+    continuation_stages: int = 1
+    seconds: float = 0.0
+    fingertip_names: list = field(default_factory=list)
+
+    def fingertip(self, name: str) -> np.ndarray:
+        """Position (3,) of the named fingertip."""
+        return self.fingertips[self.fingertip_names.index(name)]
+
+    def __repr__(self) -> str:
+        state = "converged" if self.converged else "NOT converged"
+        return (f"<SolveResult {state} in {self.iterations} iterations, residual "
+                f"{self.residual:.2e} N, energy {self.energy:.6g} J>")
+
+
+class _CholmodFactor:
+    """Supernodal Cholesky (CHOLMOD via cvxopt): symbolic analysis once per pattern,
+    numeric refactorisation per Newton step. Fails (returns False) if not PD."""
+
+    name = "cholmod"
+
+    def __init__(self, pattern):
+        from cvxopt import cholmod, matrix, spmatrix
+        self._cholmod, self._matrix = cholmod, matrix
+        cols = np.repeat(np.arange(pattern.n_dof), np.diff(pattern.indptr))
+        self._A = spmatrix(np.ones(pattern.nnz), pattern.indices.astype(int).tolist(),
+                           cols.tolist(), (pattern.n_dof, pattern.n_dof))
+        # CHOLMOD's supernodal factor with its default ordering (AMD or METIS)
+        cholmod.options["supernodal"] = 2
+        self._A.V = matrix(np.where(pattern.indices == cols, 1.0, 0.0))
+        self._F = cholmod.symbolic(self._A, uplo="U")
+
+    def factorize(self, data) -> bool:
+        self._A.V = self._matrix(data)
+        try:
+            self._cholmod.numeric(self._A, self._F)
+        except ArithmeticError:
+            return False
+        return True
+
+    def solve(self, b):
+        B = self._matrix(np.asarray(b, dtype=float))
+        self._cholmod.solve(self._F, B)
+        return np.array(B).reshape(np.shape(b))
+
+
+class _QdldlFactor:
+    """LDL^T (QDLDL) with the AMD ordering and elimination tree reused; PD is checked
+    on the pivots."""
+
+    name = "qdldl"
+
+    def __init__(self, pattern):
+        self._pattern = pattern
+        self._solver = None
+
+    def factorize(self, data) -> bool:
+        U = self._pattern.matrix(data)
+        try:
+            if self._solver is None:
+                self._solver = qdldl.Solver(U, upper=True)
+            else:
+                self._solver.update(U, upper=True)
+        except Exception:  # zero pivot: singular
+            return False
+        return bool(self._solver.factors()[1].min() > 0)
+
+    def solve(self, b):
+        b = np.asarray(b, dtype=float)
+        if b.ndim == 1:
+            return self._solver.solve(b)
+        return np.column_stack([self._solver.solve(b[:, i]) for i in range(b.shape[1])])
+
+
+_FACTORS = {"cholmod": _CholmodFactor, "qdldl": _QdldlFactor}
+
+
+class _Pattern:
+    """The fixed sparsity pattern of the Hessian and scatter maps into it.
+
+    The upper triangle is stored in CSC order for QDLDL; each element/tendon/pin
+    entry knows its slot (lower-triangle entries map to -1 and are skipped).
+    """
+
+    def __init__(self, n_dof, blocks):
+        rows = np.concatenate([r for r, _ in blocks])
+        cols = np.concatenate([c for _, c in blocks])
+        self.coo_rows, self.coo_cols = rows, cols
+        upper = rows <= cols
+        key = cols[upper].astype(np.int64) * n_dof + rows[upper]
+        uniq, inverse = np.unique(key, return_inverse=True)
+        slots = np.full(rows.size, -1, dtype=np.int64)
+        slots[upper] = inverse.ravel()
+        self.slots = slots
+        self.indices = (uniq % n_dof).astype(np.int32)
+        col = uniq // n_dof
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(col, minlength=n_dof))]).astype(np.int32)
+        self.nnz = uniq.size
+        self.n_dof = n_dof
+        bounds = np.cumsum([0] + [r.size for r, _ in blocks])
+        self.block_slots = [slots[bounds[i]:bounds[i + 1]] for i in range(len(blocks))]
+        diag_key = np.arange(n_dof, dtype=np.int64) * n_dof + np.arange(n_dof)
+        self.diag_slots = np.searchsorted(uniq, diag_key)
+
+    def matrix(self, data) -> sp.csc_matrix:
+        return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n_dof, self.n_dof))
+
+
+def _block_indices(node_lists: np.ndarray):
+    """(rows, cols) of dense 3m x 3m blocks over the given node lists (k, m)."""
+    dof = (3 * node_lists[:, :, None] + np.arange(3)).reshape(node_lists.shape[0], -1)
+    rows = np.repeat(dof[:, :, None], dof.shape[1], axis=2)
+    cols = np.repeat(dof[:, None, :], dof.shape[1], axis=1)
+    return rows.ravel(), cols.ravel()
+
+
+class Simulator:
+    """Newton statics for a :class:`~foamlab.Hand`.
+
+    Parameters
+    ----------
+    hand : Hand
+    material : Material, default Table I (160 kg/m^3, 3e6 Pa, 0.25).
+    tendon_stiffness : k_t in N/m (default :data:`DEFAULT_TENDON_STIFFNESS`).
+    pin_stiffness : k_p in N/m (default :data:`DEFAULT_PIN_STIFFNESS`).
+    gravity : (3,) m/s^2, applied to lumped nodal masses rho V / 4 per tet corner.
+    force_tol : convergence threshold on the largest nodal residual force (N).
+    max_iter : Newton iterations per continuation stage.
+    strict : raise :class:`SolverError` instead of returning an unconverged result.
+    linear_solver : "cholmod" (supernodal CHOLMOD via cvxopt, default) or "qdldl".
+
+    Example
+    -------
+    >>> import foamlab, numpy as np
+    >>> hand = foamlab.hands.four_finger()
+    >>> sim = foamlab.Simulator(hand)
+    >>> res = sim.solve(np.full(hand.n_tendons, 0.1))
+    >>> res.converged
+    True
+    """
+
+    def __init__(self, hand: Hand, material: Material | None = None, *,
+                 tendon_stiffness: float = DEFAULT_TENDON_STIFFNESS,
+                 pin_stiffness: float = DEFAULT_PIN_STIFFNESS,
+                 gravity=(0.0, 0.0, -9.81), force_tol: float = DEFAULT_FORCE_TOL,
+                 max_iter: int = 50, strict: bool = False, linear_solver: str = "cholmod"):
+        if not isinstance(hand, Hand):
+            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+        self.hand = hand
+        self.material = Material.table_i() if material is None else material
+        if not isinstance(self.material, Material):
+            raise ValueError(f"material must be a foamlab.Material, got {type(material).__name__}")
+        self.tendon_stiffness = _positive(tendon_stiffness, "tendon_stiffness", "N/m")
+        self.pin_stiffness = _positive(pin_stiffness, "pin_stiffness", "N/m")
+        self.force_tol = _positive(force_tol, "force_tol", "N")
+        gravity = np.asarray(gravity, dtype=float)
+        if gravity.shape != (3,) or not np.all(np.isfinite(gravity)):
+            raise ValueError(f"gravity must be three finite numbers in m/s^2, got {gravity!r}")
+        self.gravity = gravity
+        if int(max_iter) < 1:
+            raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+        self.max_iter = int(max_iter)
+        self.strict = bool(strict)
+        if linear_solver not in _FACTORS:
+            raise ValueError(f"linear_solver must be one of {sorted(_FACTORS)}, got {linear_solver!r}")
+        self.linear_solver = linear_solver
+        #: a reused (stale) factor must cut the residual at least this much per step
+        self.chord_ratio = 0.3
+        #: after a fresh Newton step this much residual reduction lets the next step reuse it
+        self.newton_ratio = 0.1
+        self.line_refine = True
+        self._setup()
+
+    # --------------------------------------------------------------- set-up
+    def _setup(self):
+        hand = self.hand
+        self.rest = np.ascontiguousarray(hand.nodes, dtype=float)
+        self.n_nodes = hand.n_nodes
+        self._tets = np.ascontiguousarray(hand.tets, dtype=np.int64)
+        self._Dm_inv, self._vol = fem.rest_shape_operators(self.rest, self._tets)
+        self._mu, self._lam = self.material.mu, self.material.lam
+        masses = np.zeros(self.n_nodes)
+        np.add.at(masses, self._tets.ravel(), np.repeat(self.material.density * self._vol / 4.0, 4))
+        self.masses = masses
+        self._gravity_force = masses[:, None] * self.gravity[None, :]
+        paths = list(hand.tendons.values())
+        self._path_nodes = np.concatenate(paths).astype(np.int64) if paths else np.zeros(0, np.int64)
+        self._path_ptr = np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64)
+        self.rest_lengths = hand.tendon_rest_lengths if paths else np.zeros(0)
+        self._pins = hand.pins.astype(np.int64)
+        # fingertip averaging operator S: (3 F, 3 n)
+        rows, cols, vals = [], [], []
+        for f, idx in enumerate(hand.fingertips.values()):
+            for i in range(3):
+                rows += [3 * f + i] * len(idx)
+                cols += list(3 * idx + i)
+                vals += [1.0 / len(idx)] * len(idx)
+        self._tip_op = sp.csr_matrix((vals, (rows, cols)), shape=(3 * hand.n_fingers, 3 * self.n_nodes))
+        # Hessian pattern: element blocks, tendon blocks, pin diagonal (+ full diagonal)
+        n_dof = 3 * self.n_nodes
+        blocks = [_block_indices(self._tets)]
+        for p in paths:
+            blocks.append(_block_indices(np.asarray(p)[None, :]))
+        diag = np.arange(n_dof)
+        blocks.append((diag, diag))
+        self._pattern = _Pattern(n_dof, blocks)
+        self._elem_slots = self._pattern.block_slots[0]
+        self._tendon_slots = (np.concatenate(self._pattern.block_slots[1:-1])
+                              if paths else np.zeros(0, np.int64))
+        self._base_data = np.zeros(self._pattern.nnz)
+        pin_dof = (3 * self._pins[:, None] + np.arange(3)).ravel()
+        self._base_data[self._pattern.diag_slots[pin_dof]] = self.pin_stiffness
+        self._tendon_hess = np.zeros(sum((3 * len(p)) ** 2 for p in paths))
+        self._data = np.zeros(self._pattern.nnz)
+        self._factor = _FACTORS[self.linear_solver](self._pattern)  # holds the symbolic analysis
+        self._factor_valid = False   # does the factor hold a recent equilibrium's Hessian?
+        self._tau = 1e-4             # last diagonal shift that made the Hessian PD
+
+    # ------------------------------------------------------- energy and derivatives
+    def _evaluate(self, x, a, f_const, want_hess=False, project=False):
+        """Total energy and gradient (n, 3); fills self._data when want_hess.
+        Returns (inf, None) for an inverted state."""
+        grad = np.zeros((self.n_nodes, 3))
+        if want_hess:
+            self._data[:] = self._base_data
+        E = fem.elastic_gradient_hessian(x, self._tets, self._Dm_inv, self._vol, self._mu,
+                                         self._lam, grad, self._data, self._elem_slots,
+                                         want_hess, project)
+        if not np.isfinite(E):
+            return np.inf, None
+        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
+                                 self.tendon_stiffness, grad, self._tendon_hess, want_hess)
+        d = x[self._pins] - self.rest[self._pins]
+        E += Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
+        grad[self._pins] += self.pin_stiffness * d
+        grad -= f_const
+        if want_hess:
+            fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
+        return E, grad
+
+    def _energy(self, x, a, f_const):
+        E = fem.elastic_energy(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam)
+        if not np.isfinite(E):
+            return np.inf
+        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
+                                 self.tendon_stiffness, np.zeros_like(x), self._tendon_hess, False)
+        d = x[self._pins] - self.rest[self._pins]
+        return E + Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
+
+    def _loads(self, forces):
+        if forces is None:
+            return self._gravity_force
+        return self._gravity_force + forces
+
+    def energy(self, x, activations, forces=None) -> float:
+        """Total energy E(x) in J (inf if an element is inverted)."""
+        a, f, x = self._check_activations(activations), self._check_forces(forces), self._check_x(x)
+        return float(self._energy(x, a, self._loads(f)))
+
+    def gradient(self, x, activations, forces=None) -> np.ndarray:
+        """dE/dx (n_nodes, 3) in N: minus the net force on each node."""
+        a, f, x = self._check_activations(activations), self._check_forces(forces), self._check_x(x)
+        E, g = self._evaluate(x, a, self._loads(f))
+        if g is None:
+            raise ValueError("x inverts at least one element (J <= 0); the energy is undefined there")
+        return g
+
+    def hessian(self, x, activations, project=False) -> sp.csc_matrix:
+        """Full symmetric Hessian d2E/dx2 (3n, 3n) in N/m, dofs ordered x0, y0, z0, x1, ..."""
+        a, x = self._check_activations(activations), self._check_x(x)
+        E, g = self._evaluate(x, a, self._gravity_force, want_hess=True, project=project)
+        if g is None:
+            raise ValueError("x inverts at least one element (J <= 0); the Hessian is undefined there")
+        U = self._pattern.matrix(self._data.copy())
+        return (U + sp.triu(U, 1).T).tocsc()
+
+    def tendon_lengths(self, x) -> np.ndarray:
+        """Current length l(x) of each tendon (m)."""
+        x = self._check_x(x)
+        return np.array([np.linalg.norm(np.diff(x[p], axis=0), axis=1).sum()
+                         for p in self.hand.tendons.values()])
+
+    def tendon_tensions(self, x, activations) -> np.ndarray:
+        """Tension k_t max(0, l - l_c) of each tendon (N)."""
+        a = self._check_activations(activations)
+        stretch = self.tendon_lengths(x) - self.rest_lengths * (1.0 - a)
+        return self.tendon_stiffness * np.maximum(stretch, 0.0)
+
+    def fingertips_of(self, x) -> np.ndarray:
+        """Fingertip positions (n_fingers, 3): the mean of each fingertip's nodes."""
+        x = self._check_x(x)
+        return (self._tip_op @ x.ravel()).reshape(-1, 3)
+
+    # ------------------------------------------------------------------ solving
+    def solve(self, activations, x0=None, forces=None, *, strict: bool | None = None,
+              max_iter: int | None = None) -> SolveResult:
+        """Static equilibrium for tendon activations (contraction levels) in [0, 1].
+
+        Parameters
+        ----------
+        activations : (n_tendons,) contraction levels alpha; l_c = l_0 (1 - alpha).
+        x0 : warm start: node positions (n_nodes, 3), or a previous SolveResult (then
+            its activations seed the load continuation, if one is needed).
+        forces : optional (n_nodes, 3) external nodal forces in N.
+        strict : raise SolverError if not converged (default: the simulator's setting).
+        max_iter : Newton iterations per stage (default: the simulator's setting).
+
+        Newton's method with the exact Hessian, a backtracking Armijo line search on
+        the energy that also rejects element inversion (J <= 0), per-element PSD
+        projection only when the exact Hessian is indefinite or gives no descent,
+        and load continuation (sub-stepping the activations from the start state)
+        when plain Newton fails. Converged means max_i |dE/dx_i| <= force_tol.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> a = np.zeros(sim.hand.n_tendons); a[0] = 0.3
+        >>> res = sim.solve(a)
+        >>> res2 = sim.solve(a + 0.05 * (np.arange(a.size) == 0), x0=res)
+        >>> res.converged and res2.converged
+        True
+        """
+        t0 = time.perf_counter()
+        a = self._check_activations(activations)
+        f = self._check_forces(forces)
+        strict = self.strict if strict is None else bool(strict)
+        max_iter = self.max_iter if max_iter is None else int(max_iter)
+        start_a = np.zeros_like(a)
+        start_f = None
+        if isinstance(x0, SolveResult):
+            start_a, start_f = x0.activations, x0.forces
+            x_start = x0.x
+        elif x0 is None:
+            x_start = self.rest
+        else:
+            x_start = x0
+        x_start = self._check_x(x_start, "x0")
+        if not np.isfinite(self._energy(x_start, a, self._loads(f))):
+            raise ValueError("x0 inverts at least one element (J <= 0); start from a valid state")
+        loads = self._loads(f)
+        x, stats = self._newton(x_start, a, loads, max_iter, allow_reuse=x0 is not None)
+        stages = 1
+        n_stages = 2
+        while not stats["converged"] and n_stages <= 64:
+            # Load continuation: walk from the start state's loads to the target.
+            start_loads = self._loads(start_f)
+            xs, total = x_start.copy(), dict(stats)
+            ok = True
+            for k in range(1, n_stages + 1):
+                t = k / n_stages
+                xs, st = self._newton(xs, start_a + t * (a - start_a),
+                                      start_loads + t * (loads - start_loads), max_iter, False)
+                total["iterations"] += st["iterations"]
+                total["factorizations"] += st["factorizations"]
+                if not st["converged"]:
+                    ok = False
+                    break
+            stages = n_stages
+            stats = {**st, "iterations": total["iterations"],
+                     "factorizations": total["factorizations"]}
+            if ok:
+                x = xs
+                stats["converged"] = True
+                stats["message"] = f"converged with load continuation in {n_stages} stages"
+                break
+            n_stages *= 4
+        if not stats["converged"] and stages > 1:
+            x = xs
+        res = self._result(x, a, f, stats, stages, time.perf_counter() - t0)
+        if strict and not res.converged:
+            raise SolverError(f"equilibrium solve did not converge: {res.message} "
+                              f"(residual {res.residual:.3e} N > force_tol {self.force_tol:.1e} N "
+                              f"after {res.iterations} iterations)")
+        return res
+
+    def _result(self, x, a, f, stats, stages, seconds):
+        lengths = self.tendon_lengths(x)
+        tensions = self.tendon_stiffness * np.maximum(lengths - self.rest_lengths * (1.0 - a), 0.0)
+        return SolveResult(
+            x=x, activations=a.copy(), forces=None if f is None else f.copy(),
+            fingertips=self.fingertips_of(x), converged=bool(stats["converged"]),
+            iterations=int(stats["iterations"]), energy=float(stats["energy"]),
+            residual=float(stats["residual"]), tendon_lengths=lengths, tendon_tensions=tensions,
+            message=stats["message"], factorizations=int(stats["factorizations"]),
+            continuation_stages=stages, seconds=seconds,
+            fingertip_names=self.hand.fingertip_names)
+
+    def _newton(self, x, a, loads, max_iter, allow_reuse):
+        """Newton iterations from x; returns (x, stats).
+
+        With ``allow_reuse`` (a warm start) the first steps reuse the factor left by
+        the previous solve (chord steps: one back-substitution each). For a small
+        change of the activations the first such step is the implicit-function
+        predictor; we return to full Newton as soon as they stop paying off.
+        """
+        x = x.copy()
+        reuse = allow_reuse and self._factor_valid
+        E, g = self._evaluate(x, a, loads, want_hess=not reuse)
+        have_hess = not reuse
+        res = _max_nodal(g)
+        stats = {"iterations": 0, "factorizations": 0, "converged": res <= self.force_tol,
+                 "energy": E, "residual": res, "message": "converged", "projected": 0, "regularized": 0}
+        it = 0
+        while not stats["converged"] and it < max_iter:
+            it += 1
+            if not reuse:
+                if not have_hess:
+                    E, g = self._evaluate(x, a, loads, want_hess=True)
+                ok = self._factor.factorize(self._data)
+                stats["factorizations"] += 1
+                p = -self._factor.solve(g.ravel()) if ok else None
+                if p is None or not g.ravel() @ p < 0:
+                    p = self._regularized_step(x, a, loads, g, stats)
+                    if p is None:
+                        self._factor_valid = False
+                        stats["message"] = "Hessian not positive definite even after projection"
+                        break
+                self._factor_valid = True
+            else:
+                p = -self._factor.solve(g.ravel())
+            x_new, E_new = self._line_search(x, E, g, p.reshape(-1, 3), a, loads, res)
+            if x_new is None:
+                if reuse:           # the stale factor gave no progress: refactor
+                    reuse, have_hess = False, False
+                    continue
+                stats["message"] = "line search failed to decrease the energy"
+                break
+            _, g_new = self._evaluate(x_new, a, loads, want_hess=False)
+            res_new = _max_nodal(g_new)
+            # Keep the factor for the next step (a chord step, one back-substitution)
+            # while steps shrink the residual fast; refactor as soon as they do not.
+            reuse = res_new < (self.chord_ratio if reuse else self.newton_ratio) * res
+            have_hess = False
+            x, E, g, res = x_new, E_new, g_new, res_new
+            stats["converged"] = res <= self.force_tol
+        else:
+            if not stats["converged"]:
+                stats["message"] = f"no convergence in {max_iter} Newton iterations"
+        stats.update(iterations=it, energy=E, residual=res)
+        if not stats["converged"]:
+            self._factor_valid = False
+        return x, stats
+
+    def _regularized_step(self, x, a, loads, g, stats):
+        """Descent step where the exact Hessian is not positive definite.
+
+        First H + tau diag(H) with tau growing tenfold from the last value that
+        worked (Levenberg-Marquardt style, keeps most of the curvature); as a last
+        resort the per-element projection of dP/dF (fem._project_element). The
+        shifted data are left in self._data so the factor matches them.
+        """
+        exact = self._data.copy()
+        diag = exact[self._pattern.diag_slots]
+        tau = self._tau
+        for _ in range(4):
+            self._data[:] = exact
+            self._data[self._pattern.diag_slots] += tau * np.abs(diag)
+            stats["factorizations"] += 1
+            if self._factor.factorize(self._data):
+                p = -self._factor.solve(g.ravel())
+                if g.ravel() @ p < 0:
+                    stats["regularized"] += 1
+                    self._tau = max(tau / 10.0, 1e-6)
+                    return p
+            tau *= 10.0
+        self._evaluate(x, a, loads, want_hess=True, project=True)
+        stats["factorizations"] += 1
+        stats["projected"] += 1
+        if not self._factor.factorize(self._data):
+            return None
+        return -self._factor.solve(g.ravel())
+
+    def _line_search(self, x, E, g, p, a, loads, res, c=1e-4, min_alpha=1e-10):
+        """Backtracking (Armijo) on the energy; inverted states count as +inf."""
+        slope = float(np.einsum("ij,ij->", g, p))
+        alpha = 1.0
+        roundoff = 1e-12 * (abs(E) + 1e-12)
+        while alpha >= min_alpha:
+            x_new = x + alpha * p
+            E_new = self._energy(x_new, a, loads)
+            if np.isfinite(E_new):
+                if E_new <= E + c * alpha * slope:
+                    if self.line_refine:
+                        curv = E_new - E - slope * alpha
+                        if curv > 0:
+                            aq = -slope * alpha * alpha / (2 * curv)
+                            if 0.05 * alpha < aq < 0.8 * alpha or (alpha == 1.0 and aq > 1.25):
+                                aq = min(aq, 2.0)
+                                x_q = x + aq * p
+                                E_q = self._energy(x_q, a, loads)
+                                if E_q < E_new:
+                                    return x_q, E_q
+                    return x_new, E_new
+                if abs(E_new - E) <= roundoff:
+                    # energy differences are below round-off: judge by the residual
+                    _, g_new = self._evaluate(x_new, a, loads)
+                    if _max_nodal(g_new) < res:
+                        return x_new, E_new
+            alpha *= 0.5
+        return None, None
+
+    # ------------------------------------------------------------ sensitivities
+    def fingertip_jacobian(self, res: SolveResult) -> np.ndarray:
+        """d(fingertips)/d(activations) at an equilibrium, (3 n_fingers, n_tendons) in m.
+
+        Implicit function theorem: at equilibrium g(x, a) = 0, so
+        H dx/da = -dg/da with dg/da_t = k_t l0_t dl_t/dx for a taut tendon (zero for
+        a slack one). One factorisation of H, one solve per tendon.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> J = sim.fingertip_jacobian(sim.solve(np.full(10, 0.2)))
+        >>> J.shape
+        (12, 10)
+        """
+        if not isinstance(res, SolveResult):
+            raise ValueError("fingertip_jacobian needs a SolveResult from Simulator.solve")
+        if not res.converged:
+            raise ValueError("fingertip_jacobian needs a converged equilibrium "
+                             f"(this result: {res.message})")
+        x, a = res.x, res.activations
+        _, g = self._evaluate(x, a, self._loads(res.forces), want_hess=True)
+        if not self._factor.factorize(self._data):
+            self._factor_valid = False
+            raise SolverError("the Hessian at this equilibrium is not positive definite "
+                              "(an unstable equilibrium); no sensitivities there")
+        self._factor_valid = True
+        lc = self.rest_lengths * (1.0 - a)
+        rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
+        for t, path in enumerate(self.hand.tendons.values()):
+            d = np.diff(x[path], axis=0)
+            length = np.linalg.norm(d, axis=1)
+            if length.sum() <= lc[t]:
+                continue
+            u = d / length[:, None]
+            dl = np.zeros((len(path), 3))
+            dl[:-1] -= u
+            dl[1:] += u
+            col = np.zeros((self.n_nodes, 3))
+            np.add.at(col, path, dl)
+            rhs[:, t] = -self.tendon_stiffness * self.rest_lengths[t] * col.ravel()
+        dx = self._factor.solve(rhs) if rhs.shape[1] else rhs
+        return np.asarray(self._tip_op @ dx)
+
+    # ------------------------------------------------------------ input checks
+    def _check_activations(self, activations) -> np.ndarray:
+        a = np.asarray(activations, dtype=float)
+        n = self.hand.n_tendons
+        if a.ndim != 1 or a.shape[0] != n:
+            raise ValueError(f"activations must have length {n} (one per tendon: "
+                             f"{', '.join(self.hand.tendon_names)}), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"activations contain NaN or infinity at tendon(s) "
+                             f"{[self.hand.tendon_names[i] for i in np.nonzero(~np.isfinite(a))[0]]}")
+        out = (a < 0) | (a > 1)
+        if out.any():
+            i = int(np.nonzero(out)[0][0])
+            raise ValueError(f"activations must lie in [0, 1] (contraction levels); tendon "
+                             f"{self.hand.tendon_names[i]!r} has {a[i]}")
+        return np.ascontiguousarray(a)
+
+    def _check_forces(self, forces):
+        if forces is None:
+            return None
+        f = np.asarray(forces, dtype=float)
+        if f.shape != (self.n_nodes, 3):
+            raise ValueError(f"forces must be an ({self.n_nodes}, 3) array of nodal forces in N, "
+                             f"got shape {f.shape}")
+        if not np.all(np.isfinite(f)):
+            raise ValueError("forces contain NaN or infinity")
+        return f
+
+    def _check_x(self, x, name="x"):
+        x = np.asarray(x, dtype=float)
+        if x.shape == (3 * self.n_nodes,):
+            x = x.reshape(-1, 3)
+        if x.shape != (self.n_nodes, 3):
+            raise ValueError(f"{name} must be an ({self.n_nodes}, 3) array of node positions, "
+                             f"got shape {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"{name} contains NaN or infinity")
+        return np.ascontiguousarray(x)
+
+
+def _max_nodal(g) -> float:
+    return float(np.sqrt(np.einsum("ij,ij->i", g, g).max())) if g.size else 0.0
+
+
+def _positive(value, name, unit) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number in {unit}, got {value!r}") from None
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive number in {unit}, got {value}")
+    return value

@@ -1,0 +1,274 @@
+import numpy as np
+import pytest
+
+import foamlab
+from foamlab import Simulator, SolverError, fem
+from foamlab.meshing import box_mesh
+
+from conftest import make_finger
+
+
+def _taut_state(sim, seed=0):
+    """A deformed, non-equilibrium state with every tendon taut."""
+    rng = np.random.default_rng(seed)
+    a = np.full(sim.hand.n_tendons, 0.05)
+    x = sim.rest + rng.normal(scale=1e-4, size=sim.rest.shape)
+    return x, a
+
+
+def test_gradient_matches_finite_differences(finger):
+    sim = Simulator(finger)
+    x, a = _taut_state(sim)
+    f = np.random.default_rng(1).normal(size=x.shape) * 1e-3
+    g = sim.gradient(x, a, forces=f)
+    rng = np.random.default_rng(2)
+    h = 1e-7
+    for _ in range(25):
+        i, k = rng.integers(sim.n_nodes), rng.integers(3)
+        xp, xm = x.copy(), x.copy()
+        xp[i, k] += h
+        xm[i, k] -= h
+        fd = (sim.energy(xp, a, forces=f) - sim.energy(xm, a, forces=f)) / (2 * h)
+        assert fd == pytest.approx(g[i, k], rel=1e-5, abs=1e-6 * np.abs(g).max())
+
+
+def test_hessian_matches_finite_differences(finger):
+    sim = Simulator(finger)
+    x, a = _taut_state(sim, seed=3)
+    H = sim.hessian(x, a).toarray()
+    assert np.allclose(H, H.T)
+    h = 1e-8
+    rng = np.random.default_rng(4)
+    for j in rng.choice(3 * sim.n_nodes, 12, replace=False):
+        xp, xm = x.ravel().copy(), x.ravel().copy()
+        xp[j] += h
+        xm[j] -= h
+        col = (sim.gradient(xp, a) - sim.gradient(xm, a)).ravel() / (2 * h)
+        np.testing.assert_allclose(H[:, j], col, rtol=1e-4, atol=1e-5 * np.abs(H).max())
+
+
+def test_rigid_motion_has_zero_elastic_energy_and_force(finger):
+    sim = Simulator(finger)
+    theta = 0.7
+    R = np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0], [0, 0, 1]])
+    R = R @ np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]])
+    x = sim.rest @ R.T + [0.01, -0.02, 0.03]
+    grad = np.zeros_like(x)
+    data = np.zeros(sim._pattern.nnz)
+    E = fem.elastic_gradient_hessian(x, sim._tets, sim._Dm_inv, sim._vol, sim._mu, sim._lam,
+                                     grad, data, sim._elem_slots, False, False)
+    assert abs(E) < 1e-12
+    assert np.abs(grad).max() < 1e-8
+    # tendons keep their length under rigid motion, so slack ones store nothing
+    np.testing.assert_allclose(sim.tendon_lengths(x), sim.rest_lengths, rtol=1e-12)
+    assert np.all(sim.tendon_tensions(x, np.zeros(2)) == 0)
+
+
+def test_rest_state_is_an_equilibrium_without_gravity(finger):
+    sim = Simulator(finger, gravity=(0, 0, 0))
+    res = sim.solve(np.zeros(2))
+    assert res.converged and res.iterations == 0
+    np.testing.assert_allclose(res.x, sim.rest)
+
+
+def test_projected_hessian_is_psd_and_exact_where_definite(finger):
+    sim = Simulator(finger, gravity=(0, 0, 0))
+    x = sim.rest.copy()
+    x[:, :2] *= 0.85                       # lateral compression: element twist modes go negative
+    x[:, 0] += 0.002 * np.sin(40 * sim.rest[:, 2])
+    a = np.zeros(2)
+    H = sim.hessian(x, a).toarray()
+    Hp = sim.hessian(x, a, project=True).toarray()
+    assert np.linalg.eigvalsh(Hp).min() > -1e-8 * np.abs(Hp).max()
+    assert not np.allclose(H, Hp)           # projection did something here ...
+    Hr, Hrp = (sim.hessian(sim.rest * [1, 1, 1.01], a, project=p).toarray() for p in (False, True))
+    np.testing.assert_allclose(Hr, Hrp, atol=1e-9 * np.abs(Hr).max())  # ... and nothing here
+
+
+def _cantilever_tip_deflection(nx, n_cross, load=0.02):
+    L, b = 0.1, 0.01
+    nodes, tets = box_mesh((L, b, b), (nx, n_cross, n_cross))
+    pins = np.nonzero(nodes[:, 0] < 1e-12)[0]
+    tip = np.nonzero(np.isclose(nodes[:, 0], L))[0]
+    hand = foamlab.Hand.from_arrays(nodes, tets, pins=pins, fingertips={"tip": tip})
+    sim = Simulator(hand, gravity=(0, 0, 0), force_tol=1e-10)
+    f = np.zeros_like(nodes)
+    f[tip, 2] = -load / tip.size
+    res = sim.solve(np.zeros(0), forces=f)
+    assert res.converged
+    return -(res.fingertips[0, 2] - hand.rest_fingertips()[0, 2])
+
+
+def test_cantilever_converges_to_beam_theory_with_refinement():
+    m = foamlab.Material.table_i()
+    L, b, P = 0.1, 0.01, 0.02
+    I = b ** 4 / 12
+    kappa = 10 * (1 + m.poisson_ratio) / (12 + 11 * m.poisson_ratio)   # Timoshenko, square section
+    exact = P * L ** 3 / (3 * m.youngs_modulus * I) + P * L / (kappa * m.mu * b * b)
+    errors = [abs(_cantilever_tip_deflection(10 * n, n) - exact) / exact for n in (2, 4, 8)]
+    # linear tets lock in bending (too stiff on coarse meshes); halving h cuts the
+    # error about fourfold (second order in the tip deflection)
+    assert errors[0] > errors[1] > errors[2]
+    assert errors[0] / errors[1] > 2.0 and errors[1] / errors[2] > 2.5
+    assert errors[2] < 0.08
+
+
+def test_fingertip_moves_monotonically_with_contraction(four_finger_sim):
+    sim = four_finger_sim
+    hand = sim.hand
+    i = hand.tendon_names.index("finger1_flexor")
+    rest_tip = hand.rest_fingertips()[0]
+    dist, res = [], None
+    for level in np.linspace(0, 0.5, 11):
+        a = np.zeros(hand.n_tendons)
+        a[i] = level
+        res = sim.solve(a, x0=res)
+        assert res.converged
+        dist.append(np.linalg.norm(res.fingertips[0] - rest_tip))
+    assert np.all(np.diff(dist) > 0)
+    assert dist[-1] > 0.03                       # a 50% flexor pull bends the finger by cm
+    # the flexor curls finger 1 (at +x) toward the palm centre
+    assert res.fingertips[0, 0] < rest_tip[0] - 0.02
+
+
+def test_every_tendon_at_half_contraction_converges(four_finger_sim):
+    res = four_finger_sim.solve(np.full(10, 0.5), strict=True)
+    assert res.converged and res.residual <= four_finger_sim.force_tol
+    assert np.all(res.tendon_tensions > 0)
+
+
+def test_random_large_contractions_converge(four_finger_sim):
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        assert four_finger_sim.solve(rng.uniform(0, 0.7, 10)).converged
+
+
+def test_warm_start_agrees_with_cold_start(four_finger_sim):
+    sim = four_finger_sim
+    a = np.linspace(0.05, 0.4, 10)
+    cold = sim.solve(a)
+    b = a.copy()
+    b[3] += 0.05
+    warm = sim.solve(b, x0=cold)
+    cold_b = sim.solve(b)
+    assert warm.converged and cold_b.converged
+    np.testing.assert_allclose(warm.fingertips, cold_b.fingertips, atol=1e-6)
+    warm_x = sim.solve(b, x0=cold.x)       # a plain array works too
+    np.testing.assert_allclose(warm_x.fingertips, cold_b.fingertips, atol=1e-6)
+
+
+def test_external_force_moves_the_fingertip(four_finger_sim):
+    sim = four_finger_sim
+    hand = sim.hand
+    f = np.zeros((hand.n_nodes, 3))
+    tip = hand.fingertips["finger2"]
+    f[tip, 0] = 0.5 / tip.size               # 0.5 N sideways on finger 2's tip
+    res = sim.solve(np.zeros(10), forces=f)
+    base = sim.solve(np.zeros(10))
+    assert res.converged
+    assert res.fingertips[1, 0] - base.fingertips[1, 0] > 1e-4
+
+
+def test_gravity_sags_a_horizontal_beam():
+    nodes, tets = box_mesh((0.1, 0.01, 0.01), (20, 2, 2))
+    hand = foamlab.Hand.from_arrays(nodes, tets, pins=np.nonzero(nodes[:, 0] < 1e-12)[0],
+                                    fingertips={"tip": np.nonzero(np.isclose(nodes[:, 0], 0.1))[0]})
+    soft = foamlab.Material(160.0, 3e4, 0.25)
+    res = Simulator(hand, material=soft).solve(np.zeros(0))
+    assert res.fingertips[0, 2] < hand.rest_fingertips()[0, 2] - 1e-4
+
+
+def test_fingertip_jacobian_matches_finite_differences(four_finger_sim):
+    sim = Simulator(four_finger_sim.hand, force_tol=1e-9)
+    a = np.linspace(0.1, 0.3, 10)
+    res = sim.solve(a)
+    J = sim.fingertip_jacobian(res)
+    assert J.shape == (12, 10)
+    h = 1e-5
+    for t in (0, 3, 8):
+        ap, am = a.copy(), a.copy()
+        ap[t] += h
+        am[t] -= h
+        fd = (sim.solve(ap, x0=res).fingertips - sim.solve(am, x0=res).fingertips).ravel() / (2 * h)
+        np.testing.assert_allclose(J[:, t], fd, atol=2e-3 * np.abs(fd).max() + 1e-7)
+
+
+def test_slack_tendon_has_zero_sensitivity(finger):
+    sim = Simulator(finger)
+    res = sim.solve(np.array([0.3, 0.0]))   # the extensor is stretched ... or slack
+    J = sim.fingertip_jacobian(res)
+    if res.tendon_tensions[1] == 0:
+        assert np.all(J[:, 1] == 0)
+    assert np.abs(J[:, 0]).max() > 0
+
+
+def test_unconverged_is_never_silent(four_finger_sim):
+    res = four_finger_sim.solve(np.full(10, 0.4), max_iter=1)
+    assert not res.converged and res.message
+    with pytest.raises(SolverError, match="did not converge"):
+        four_finger_sim.solve(np.full(10, 0.4), max_iter=1, strict=True)
+    with pytest.raises(ValueError, match="converged"):
+        four_finger_sim.fingertip_jacobian(res)
+
+
+@pytest.mark.parametrize("a, word", [
+    (np.full(9, 0.1), "length 10"),
+    (np.r_[np.full(9, 0.1), np.nan], "NaN"),
+    (np.r_[np.full(9, 0.1), 1.2], r"\[0, 1\]"),
+    (np.r_[np.full(9, 0.1), -0.1], r"\[0, 1\]"),
+    (np.zeros((2, 10)), "length 10"),
+])
+def test_bad_activations(four_finger_sim, a, word):
+    with pytest.raises(ValueError, match=word):
+        four_finger_sim.solve(a)
+
+
+def test_bad_forces_and_starts(four_finger_sim):
+    sim = four_finger_sim
+    a = np.zeros(10)
+    with pytest.raises(ValueError, match="forces"):
+        sim.solve(a, forces=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="NaN"):
+        sim.solve(a, forces=np.full((sim.n_nodes, 3), np.nan))
+    with pytest.raises(ValueError, match="x0"):
+        sim.solve(a, x0=np.zeros((5, 3)))
+    with pytest.raises(ValueError, match="inverts"):
+        sim.solve(a, x0=sim.rest * [1, 1, -1])
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(tendon_stiffness=-1), "tendon_stiffness"),
+    (dict(pin_stiffness=0), "pin_stiffness"),
+    (dict(gravity=(0, 9.81)), "gravity"),
+    (dict(linear_solver="magic"), "linear_solver"),
+    (dict(material="foam"), "Material"),
+])
+def test_bad_simulator_settings(finger, kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        Simulator(finger, **kwargs)
+
+
+def test_stiffness_settings_are_reported(finger):
+    sim = Simulator(finger, tendon_stiffness=2e4, pin_stiffness=5e5)
+    assert (sim.tendon_stiffness, sim.pin_stiffness) == (2e4, 5e5)
+    default = Simulator(finger)
+    assert default.tendon_stiffness == foamlab.simulator.DEFAULT_TENDON_STIFFNESS
+    assert default.pin_stiffness == foamlab.simulator.DEFAULT_PIN_STIFFNESS
+
+
+def test_qdldl_backend_agrees(finger):
+    a = np.array([0.3, 0.1])
+    r1 = Simulator(finger).solve(a)
+    r2 = Simulator(finger, linear_solver="qdldl").solve(a)
+    np.testing.assert_allclose(r1.fingertips, r2.fingertips, atol=1e-7)
+
+
+def test_tendon_energy_is_the_unilateral_spring(finger):
+    sim = Simulator(finger, gravity=(0, 0, 0))
+    x = sim.rest.copy()
+    a = np.array([0.2, 0.0])
+    # at rest the foam, pins and the slack extensor store nothing; the flexor stores
+    # k/2 (l0 - l0 (1 - 0.2))^2
+    expected = 0.5 * sim.tendon_stiffness * (0.2 * sim.rest_lengths[0]) ** 2
+    assert sim.energy(x, a) == pytest.approx(expected, rel=1e-12)
+    np.testing.assert_allclose(sim.tendon_tensions(x, a), [sim.tendon_stiffness * 0.2 * sim.rest_lengths[0], 0])
