@@ -10,7 +10,7 @@ Soft Foam Robot Hands" (Humanoids 2018).
 from .material import Material
 from .hand import Hand
 from .simulator import Simulator, SolveResult, SolverError
-from . import hands, meshing
+from . import hands, meshing, viz
 
-__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing"]
+__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing", "viz"]
 __version__ = "0.1.0"

@@ -1,0 +1,206 @@
+"""Benchmark of the equilibrium solver on the four-finger hand.
+
+    python -m foamlab.bench                 # full run (about a minute)
+    python -m foamlab.bench --quick         # a smoke run
+    python -m foamlab.bench --json out.json
+
+Prints, for foamlab's solver and for a plain baseline measured in the same run
+(Newton with a fresh COO -> CSC assembly and ``scipy.sparse.linalg.spsolve`` every
+iteration, no reuse of anything), the median time of
+
+- a solve from rest to random activations in [0, 0.5], and
+- a warm-started slider step (one tendon changes by 0.05),
+
+with Newton iterations and the speed-up, plus where one Newton iteration's time goes.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spl
+
+from . import hands
+from .simulator import Simulator, _max_nodal
+
+__all__ = ["plain_newton", "run_benchmark", "main"]
+
+
+def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
+    """Reference solver: same energy and line search as ``sim``, but each Newton
+    iteration assembles the Hessian from element blocks as a new COO matrix,
+    converts it to CSC and calls ``spsolve`` (no pattern, factor or step reuse).
+    Returns (x, iterations, converged)."""
+    a = sim._check_activations(activations)
+    loads = sim._loads(None)
+    x = sim.rest.copy() if x0 is None else np.array(x0, dtype=float)
+    n_tets = sim._tets.shape[0]
+    identity = np.arange(n_tets * 144, dtype=np.int64)
+    blocks = sim._pattern
+    n_elem = n_tets * 144
+    rows_e, cols_e = blocks.coo_rows[:n_elem], blocks.coo_cols[:n_elem]
+    n_ten = sim._tendon_hess.size
+    rows_t, cols_t = blocks.coo_rows[n_elem:n_elem + n_ten], blocks.coo_cols[n_elem:n_elem + n_ten]
+    pin_dof = (3 * sim._pins[:, None] + np.arange(3)).ravel()
+    from . import fem
+
+    for it in range(1, max_iter + 1):
+        grad = np.zeros_like(x)
+        elem = np.zeros(n_elem)
+        E = fem.elastic_gradient_hessian(x, sim._tets, sim._Dm_inv, sim._vol, sim._mu, sim._lam,
+                                         grad, elem, identity, True, False)
+        Et, _ = fem.tendon_terms(x, sim._path_nodes, sim._path_ptr, sim.rest_lengths, a,
+                                 sim.tendon_stiffness, grad, sim._tendon_hess, True)
+        d = x[sim._pins] - sim.rest[sim._pins]
+        E += Et + 0.5 * sim.pin_stiffness * np.sum(d * d) - np.sum(loads * x)
+        grad[sim._pins] += sim.pin_stiffness * d
+        grad -= loads
+        res = _max_nodal(grad)
+        if res <= sim.force_tol:
+            return x, it - 1, True
+        rows = np.concatenate([rows_e, rows_t, pin_dof])
+        cols = np.concatenate([cols_e, cols_t, pin_dof])
+        vals = np.concatenate([elem, sim._tendon_hess, np.full(pin_dof.size, sim.pin_stiffness)])
+        H = sp.coo_matrix((vals, (rows, cols)), shape=(x.size, x.size)).tocsc()
+        p = -spl.spsolve(H, grad.ravel())
+        tau = 1e-4
+        while not grad.ravel() @ p < 0:          # indefinite: shift the diagonal
+            p = -spl.spsolve((H + tau * sp.diags(np.abs(H.diagonal()))).tocsc(), grad.ravel())
+            tau *= 10
+        x_new, _ = sim._line_search(x, E, grad, p.reshape(-1, 3), a, loads, res)
+        if x_new is None:
+            return x, it, False
+        x = x_new
+    return x, max_iter, False
+
+
+def _slider_sequence(n_tendons, steps, rng, start):
+    """Activations a slider user would produce: one tendon moves by +-0.05 per step."""
+    a = start.copy()
+    seq = []
+    for k in range(steps):
+        t = k % n_tendons
+        delta = 0.05 if rng.random() < 0.6 else -0.05
+        if not 0.0 <= a[t] + delta <= 1.0:
+            delta = -delta
+        a = a.copy()
+        a[t] += delta
+        seq.append(a)
+    return seq
+
+
+def _time_breakdown(sim, a, repeats=20):
+    res = sim.solve(a)
+    x, loads = res.x, sim._loads(None)
+
+    def per_call(fn):
+        fn()
+        t = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        return (time.perf_counter() - t) / repeats * 1e3
+
+    g = np.ones(x.size)
+    return {
+        "energy_ms": per_call(lambda: sim._energy(x, a, loads)),
+        "gradient_ms": per_call(lambda: sim._evaluate(x, a, loads)),
+        "gradient_hessian_assembly_ms": per_call(lambda: sim._evaluate(x, a, loads, want_hess=True)),
+        "numeric_factorization_ms": per_call(lambda: sim._factor.factorize(sim._data)),
+        "back_substitution_ms": per_call(lambda: sim._factor.solve(g)),
+    }
+
+
+def run_benchmark(n_solves=20, n_steps=40, n_baseline=5, seed=0, linear_solver="cholmod"):
+    """Run the benchmark and return its figures as a dict (times in ms)."""
+    hand = hands.four_finger()
+    sim = Simulator(hand, linear_solver=linear_solver)
+    rng = np.random.default_rng(seed)
+    sim.solve(rng.uniform(0, 0.5, hand.n_tendons))              # compile the kernels
+    targets = [rng.uniform(0, 0.5, hand.n_tendons) for _ in range(n_solves)]
+    t_rest, it_rest = [], []
+    for a in targets:
+        t0 = time.perf_counter()
+        res = sim.solve(a)
+        t_rest.append(time.perf_counter() - t0)
+        it_rest.append(res.iterations)
+        if not res.converged:
+            raise RuntimeError(f"benchmark solve did not converge: {res.message}")
+    seq = _slider_sequence(hand.n_tendons, n_steps, rng, targets[-1])
+    res = sim.solve(targets[-1])
+    t_step, it_step, fac_step = [], [], []
+    for a in seq:
+        t0 = time.perf_counter()
+        res = sim.solve(a, x0=res)
+        t_step.append(time.perf_counter() - t0)
+        it_step.append(res.iterations)
+        fac_step.append(res.factorizations)
+        if not res.converged:
+            raise RuntimeError(f"benchmark slider step did not converge: {res.message}")
+    # the plain baseline, same run, same targets (fewer of them: it is slow)
+    b_rest, bi_rest = [], []
+    for a in targets[:n_baseline]:
+        t0 = time.perf_counter()
+        _, its, ok = plain_newton(sim, a)
+        b_rest.append(time.perf_counter() - t0)
+        bi_rest.append(its)
+    b_step, bi_step = [], []
+    prev = sim.solve(targets[-1]).x
+    for a in seq[:n_baseline]:
+        t0 = time.perf_counter()
+        prev, its, ok = plain_newton(sim, a, x0=prev)
+        b_step.append(time.perf_counter() - t0)
+        bi_step.append(its)
+    ms = lambda v: float(np.median(v) * 1e3)
+    out = {
+        "hand": f"four_finger: {hand.n_nodes} nodes, {hand.n_tets} tets, {3 * hand.n_nodes} unknowns",
+        "machine": f"{platform.processor() or platform.machine()}, python {platform.python_version()}",
+        "linear_solver": linear_solver,
+        "solve_from_rest_ms": ms(t_rest), "solve_from_rest_iterations": float(np.median(it_rest)),
+        "slider_step_ms": ms(t_step), "slider_step_iterations": float(np.median(it_step)),
+        "slider_step_factorizations": float(np.median(fac_step)),
+        "baseline_solve_from_rest_ms": ms(b_rest), "baseline_solve_from_rest_iterations": float(np.median(bi_rest)),
+        "baseline_slider_step_ms": ms(b_step), "baseline_slider_step_iterations": float(np.median(bi_step)),
+    }
+    out["speedup_solve_from_rest"] = out["baseline_solve_from_rest_ms"] / out["solve_from_rest_ms"]
+    out["speedup_slider_step"] = out["baseline_slider_step_ms"] / out["slider_step_ms"]
+    out["one_iteration"] = _time_breakdown(sim, targets[0])
+    return out
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--solves", type=int, default=20, help="solves from rest")
+    parser.add_argument("--steps", type=int, default=40, help="slider steps")
+    parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--linear-solver", default="cholmod", choices=["cholmod", "qdldl"])
+    parser.add_argument("--quick", action="store_true", help="a few of each, for a smoke test")
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+    if args.quick:
+        args.solves, args.steps, args.baseline = 3, 5, 1
+    r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver)
+    print(f"foamlab.bench  {r['hand']}  ({r['machine']}, linear solver {r['linear_solver']})")
+    print(f"{'':28s}{'foamlab':>12s}{'baseline':>12s}{'speed-up':>10s}")
+    print(f"{'solve from rest, median':28s}{r['solve_from_rest_ms']:10.1f}ms{r['baseline_solve_from_rest_ms']:10.1f}ms"
+          f"{r['speedup_solve_from_rest']:9.1f}x")
+    print(f"{'  Newton iterations':28s}{r['solve_from_rest_iterations']:12.0f}{r['baseline_solve_from_rest_iterations']:12.0f}")
+    print(f"{'slider step, median':28s}{r['slider_step_ms']:10.1f}ms{r['baseline_slider_step_ms']:10.1f}ms"
+          f"{r['speedup_slider_step']:9.1f}x")
+    print(f"{'  Newton iterations':28s}{r['slider_step_iterations']:12.0f}{r['baseline_slider_step_iterations']:12.0f}"
+          f"   ({r['slider_step_factorizations']:.0f} factorisations)")
+    print("one Newton iteration, where the time goes:")
+    for k, v in r["one_iteration"].items():
+        print(f"  {k:32s}{v:8.2f} ms")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(r, f, indent=1)
+    return r
+
+
+if __name__ == "__main__":
+    main()
