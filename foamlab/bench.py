@@ -65,27 +65,31 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
         rows = np.concatenate([rows_e, rows_t, pin_dof])
         cols = np.concatenate([cols_e, cols_t, pin_dof])
         vals = np.concatenate([elem, sim._tendon_hess, np.full(pin_dof.size, sim.pin_stiffness)])
-        H = sp.coo_matrix((vals, (rows, cols)), shape=(x.size, x.size)).tocsc()
+        # the kernel fills the element blocks of one triangle; mirror them
+        U = sp.coo_matrix((vals, (rows, cols)), shape=(x.size, x.size)).tocsc()
+        U = sp.triu(U, format="csc")
+        H = (U + sp.triu(U, 1).T).tocsc()
         p = -spl.spsolve(H, grad.ravel())
         tau = 1e-4
         while not grad.ravel() @ p < 0:          # indefinite: shift the diagonal
             p = -spl.spsolve((H + tau * sp.diags(np.abs(H.diagonal()))).tocsc(), grad.ravel())
             tau *= 10
-        x_new, _ = sim._line_search(x, E, grad, p.reshape(-1, 3), a, loads, res)
+        x_new, _, _, _ = sim._line_search(x, E, grad, p.reshape(-1, 3), a, loads, res)
         if x_new is None:
             return x, it, False
         x = x_new
     return x, max_iter, False
 
 
-def _slider_sequence(n_tendons, steps, rng, start):
-    """Activations a slider user would produce: one tendon moves by +-0.05 per step."""
+def _slider_sequence(n_tendons, steps, rng, start, high=0.5):
+    """Activations a slider user would produce: each step moves one tendon (in turn)
+    by +0.05 or -0.05 at random, staying within [0, high] (the paper's range)."""
     a = start.copy()
     seq = []
     for k in range(steps):
         t = k % n_tendons
-        delta = 0.05 if rng.random() < 0.6 else -0.05
-        if not 0.0 <= a[t] + delta <= 1.0:
+        delta = 0.05 if rng.random() < 0.5 else -0.05
+        if not 0.0 <= a[t] + delta <= high:
             delta = -delta
         a = a.copy()
         a[t] += delta

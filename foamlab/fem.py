@@ -18,7 +18,7 @@ and, per tendon (a polyline through mesh nodes with current length l(x)),
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 __all__ = [
     "rest_shape_operators",
@@ -203,24 +203,45 @@ def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, w
         if not want_hess:
             continue
         c = mu - lam * logJ
+        base = 144 * e
+        if project:
+            _element_hessian(g, h, V, mu, lam, c, He)
+            _project_element(He, F, g, V, mu, lam, c)
+            for r in range(12):
+                for q in range(12):
+                    slot = slots[base + 12 * r + q]
+                    if slot >= 0:
+                        data[slot] += He[r, q]
+            continue
+        # Only the blocks that land in the stored upper triangle: block (a, b) with
+        # node tet[a] < tet[b], and the upper half of the diagonal blocks.
         for a in range(4):
             for b in range(4):
+                if tet[a] > tet[b]:
+                    continue
                 gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
                 for i in range(3):
-                    for k in range(3):
+                    k0 = i if a == b else 0
+                    for k in range(k0, 3):
                         v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
                         if i == k:
                             v += gg
-                        He[3 * a + i, 3 * b + k] = V * v
-        if project:
-            _project_element(He, F, g, V, mu, lam, c)
-        base = 144 * e
-        for r in range(12):
-            for q in range(12):
-                slot = slots[base + 12 * r + q]
-                if slot >= 0:
-                    data[slot] += He[r, q]
+                        data[slots[base + 12 * (3 * a + i) + 3 * b + k]] += V * v
     return total
+
+
+@njit(cache=True, inline="always")
+def _element_hessian(g, h, V, mu, lam, c, He):
+    """Full 12x12 element Hessian (see elastic_gradient_hessian) into He."""
+    for a in range(4):
+        for b in range(4):
+            gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
+            for i in range(3):
+                for k in range(3):
+                    v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
+                    if i == k:
+                        v += gg
+                    He[3 * a + i, 3 * b + k] = V * v
 
 
 @njit(cache=True)
@@ -295,3 +316,118 @@ def scatter_add(values, target_index, out):
         t = target_index[i]
         if t >= 0:
             out[t] += values[i]
+
+
+# --------------------------------------------------------------------------------------
+# Parallel kernels (numba prange): per-element work in parallel, then a serial
+# accumulation, so no two threads ever write the same node or matrix entry.
+
+@njit(cache=True, parallel=True)
+def element_forces(x, tets, Dm_inv, vol, mu, lam, forces):
+    """Neo-Hookean energy (inf if any element is inverted) and the elastic force
+    contributions dW/dx_a of each element into ``forces`` (n_tets, 4, 3)."""
+    n = tets.shape[0]
+    energies = np.zeros(n)
+    for e in prange(n):
+        F = np.empty((3, 3))
+        FinvT = np.empty((3, 3))
+        g = np.empty((4, 3))
+        tet = tets[e]
+        _deformation_gradient(x, tet, Dm_inv[e], F)
+        J = _det3(F)
+        if J <= 0.0:
+            energies[e] = np.inf
+            continue
+        _inv_transpose(F, J, FinvT)
+        logJ = np.log(J)
+        I1 = 0.0
+        for i in range(3):
+            for j in range(3):
+                I1 += F[i, j] * F[i, j]
+        V = vol[e]
+        energies[e] = V * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        _shape_gradients(Dm_inv[e], g)
+        s_ = lam * logJ - mu
+        for a in range(4):
+            for i in range(3):
+                ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
+                fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
+                forces[e, a, i] = V * (mu * fa + s_ * ha)
+    return energies.sum()
+
+
+@njit(cache=True)
+def gather_forces(tets, forces, grad):
+    """grad[tets[e, a]] += forces[e, a]."""
+    for e in range(tets.shape[0]):
+        for a in range(4):
+            node = tets[e, a]
+            for i in range(3):
+                grad[node, i] += forces[e, a, i]
+
+
+def upper_entry_slots(tets, full_slots):
+    """For each tet, the slots of the 78 entries of its Hessian that lie in the
+    stored upper triangle, in the order :func:`element_hessians_upper` writes them."""
+    n = tets.shape[0]
+    out = np.empty((n, 78), dtype=np.int64)
+    _fill_upper_slots(tets, full_slots, out)
+    return out
+
+
+@njit(cache=True)
+def _fill_upper_slots(tets, full_slots, out):
+    for e in range(tets.shape[0]):
+        tet = tets[e]
+        k = 0
+        for a in range(4):
+            for b in range(4):
+                if tet[a] > tet[b]:
+                    continue
+                for i in range(3):
+                    k0 = i if a == b else 0
+                    for q in range(k0, 3):
+                        out[e, k] = full_slots[144 * e + 12 * (3 * a + i) + 3 * b + q]
+                        k += 1
+
+
+@njit(cache=True, parallel=True)
+def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
+    """The 78 upper-triangle entries of each element's exact Neo-Hookean Hessian
+    (see :func:`elastic_gradient_hessian` for the block formula) into ``values``.
+    Returns False if an element is inverted."""
+    n = tets.shape[0]
+    ok = np.ones(n, dtype=np.bool_)
+    for e in prange(n):
+        F = np.empty((3, 3))
+        FinvT = np.empty((3, 3))
+        g = np.empty((4, 3))
+        h = np.empty((4, 3))
+        tet = tets[e]
+        _deformation_gradient(x, tet, Dm_inv[e], F)
+        J = _det3(F)
+        if J <= 0.0:
+            ok[e] = False
+            continue
+        _inv_transpose(F, J, FinvT)
+        c = mu - lam * np.log(J)
+        V = vol[e]
+        _shape_gradients(Dm_inv[e], g)
+        for a in range(4):
+            for i in range(3):
+                h[a, i] = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
+        k = 0
+        for a in range(4):
+            for b in range(4):
+                if tet[a] > tet[b]:
+                    continue
+                gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
+                for i in range(3):
+                    k0 = i if a == b else 0
+                    for q in range(k0, 3):
+                        v = lam * h[a, i] * h[b, q] + c * h[b, i] * h[a, q]
+                        if i == q:
+                            v += gg
+                        values[e, k] = V * v
+                        k += 1
+    return ok.all()

@@ -31,7 +31,7 @@ DEFAULT_TENDON_STIFFNESS = 1.0e5
 #: Pin spring constant k_p in N/m: ~50x the local stiffness E h of a 5 mm element.
 DEFAULT_PIN_STIFFNESS = 1.0e6
 #: Convergence: the largest net force on any node, |dE/dx_i|, below this (N).
-DEFAULT_FORCE_TOL = 1.0e-6
+DEFAULT_FORCE_TOL = 1.0e-5
 
 
 class SolverError(RuntimeError):
@@ -90,6 +90,7 @@ class _CholmodFactor:
         cholmod.options["supernodal"] = 2
         self._A.V = matrix(np.where(pattern.indices == cols, 1.0, 0.0))
         self._F = cholmod.symbolic(self._A, uplo="U")
+        self._rhs = self._rhs_view = None
 
     def factorize(self, data) -> bool:
         self._A.V = self._matrix(data)
@@ -100,9 +101,18 @@ class _CholmodFactor:
         return True
 
     def solve(self, b):
-        B = self._matrix(np.asarray(b, dtype=float))
+        b = np.asarray(b, dtype=float)
+        if b.ndim == 1:
+            # reuse one cvxopt matrix and a numpy view of it: no conversions per solve
+            if self._rhs is None:
+                self._rhs = self._matrix(0.0, (b.size, 1))
+                self._rhs_view = np.asarray(memoryview(self._rhs)).reshape(-1)
+            self._rhs_view[:] = b
+            self._cholmod.solve(self._F, self._rhs)
+            return self._rhs_view.copy()
+        B = self._matrix(b)
         self._cholmod.solve(self._F, B)
-        return np.array(B).reshape(np.shape(b))
+        return np.array(B).reshape(b.shape)
 
 
 class _QdldlFactor:
@@ -225,11 +235,18 @@ class Simulator:
         if linear_solver not in _FACTORS:
             raise ValueError(f"linear_solver must be one of {sorted(_FACTORS)}, got {linear_solver!r}")
         self.linear_solver = linear_solver
-        #: a reused (stale) factor must cut the residual at least this much per step
-        self.chord_ratio = 0.3
-        #: after a fresh Newton step this much residual reduction lets the next step reuse it
-        self.newton_ratio = 0.1
+        # Factor reuse policy (tuned on the four-finger hand with foamlab.bench): a
+        # Newton step that cuts the largest nodal force below ``newton_ratio`` times its
+        # old value lets the next step reuse the factor; quasi-Newton steps on a
+        # reused factor continue while each cuts it below ``chord_ratio`` times.
+        self.newton_ratio = 0.5
+        self.chord_ratio = 0.9
+        #: curvature pairs kept for the quasi-Newton (L-BFGS) steps on a reused factor
+        self.lbfgs_memory = 8
+        #: try one cubic-interpolation step after an accepted line-search step
         self.line_refine = True
+        #: where the exact Hessian is indefinite, first try the last good factor
+        self.stale_fallback = True
         self._setup()
 
     # --------------------------------------------------------------- set-up
@@ -272,23 +289,30 @@ class Simulator:
         pin_dof = (3 * self._pins[:, None] + np.arange(3)).ravel()
         self._base_data[self._pattern.diag_slots[pin_dof]] = self.pin_stiffness
         self._tendon_hess = np.zeros(sum((3 * len(p)) ** 2 for p in paths))
+        self._upper_slots = fem.upper_entry_slots(self._tets, self._elem_slots).reshape(-1)
+        self._elem_values = np.zeros((self._tets.shape[0], 78))
+        self._elem_forces = np.zeros((self._tets.shape[0], 4, 3))
         self._data = np.zeros(self._pattern.nnz)
-        self._factor = _FACTORS[self.linear_solver](self._pattern)  # holds the symbolic analysis
-        self._factor_valid = False   # does the factor hold a recent equilibrium's Hessian?
+        # Two factors with the same symbolic analysis: a refactorisation goes into the
+        # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
+        self._factor = _FACTORS[self.linear_solver](self._pattern)
+        self._spare = _FACTORS[self.linear_solver](self._pattern)
+        self._factor_valid = False   # does self._factor hold a recent positive definite Hessian?
+        self._memory = None          # quasi-Newton curvature pairs on top of self._factor
         self._tau = 1e-4             # last diagonal shift that made the Hessian PD
 
     # ------------------------------------------------------- energy and derivatives
     def _evaluate(self, x, a, f_const, want_hess=False, project=False):
-        """Total energy and gradient (n, 3); fills self._data when want_hess.
-        Returns (inf, None) for an inverted state."""
-        grad = np.zeros((self.n_nodes, 3))
-        if want_hess:
-            self._data[:] = self._base_data
-        E = fem.elastic_gradient_hessian(x, self._tets, self._Dm_inv, self._vol, self._mu,
-                                         self._lam, grad, self._data, self._elem_slots,
-                                         want_hess, project)
+        """Total energy and gradient (n, 3); with want_hess also the Hessian values in
+        self._data. Returns (inf, None) for an inverted state."""
+        if project:
+            return self._evaluate_projected(x, a, f_const)
+        E = fem.element_forces(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam,
+                               self._elem_forces)
         if not np.isfinite(E):
             return np.inf, None
+        grad = np.zeros((self.n_nodes, 3))
+        fem.gather_forces(self._tets, self._elem_forces, grad)
         Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
                                  self.tendon_stiffness, grad, self._tendon_hess, want_hess)
         d = x[self._pins] - self.rest[self._pins]
@@ -296,7 +320,30 @@ class Simulator:
         grad[self._pins] += self.pin_stiffness * d
         grad -= f_const
         if want_hess:
+            fem.element_hessians_upper(x, self._tets, self._Dm_inv, self._vol, self._mu,
+                                       self._lam, self._elem_values)
+            self._data[:] = self._base_data
+            fem.scatter_add(self._elem_values.reshape(-1), self._upper_slots, self._data)
             fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
+        return E, grad
+
+    def _evaluate_projected(self, x, a, f_const):
+        """As _evaluate(want_hess=True), with element stress derivatives projected to
+        positive semi-definite (the serial reference kernel)."""
+        grad = np.zeros((self.n_nodes, 3))
+        self._data[:] = self._base_data
+        E = fem.elastic_gradient_hessian(x, self._tets, self._Dm_inv, self._vol, self._mu,
+                                         self._lam, grad, self._data, self._elem_slots,
+                                         True, True)
+        if not np.isfinite(E):
+            return np.inf, None
+        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
+                                 self.tendon_stiffness, grad, self._tendon_hess, True)
+        d = x[self._pins] - self.rest[self._pins]
+        E += Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
+        grad[self._pins] += self.pin_stiffness * d
+        grad -= f_const
+        fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
         return E, grad
 
     def _energy(self, x, a, f_const):
@@ -450,10 +497,13 @@ class Simulator:
     def _newton(self, x, a, loads, max_iter, allow_reuse):
         """Newton iterations from x; returns (x, stats).
 
-        With ``allow_reuse`` (a warm start) the first steps reuse the factor left by
-        the previous solve (chord steps: one back-substitution each). For a small
-        change of the activations the first such step is the implicit-function
-        predictor; we return to full Newton as soon as they stop paying off.
+        Each Newton step factors the exact Hessian. While steps shrink the residual
+        fast, the next ones reuse that factor instead: quasi-Newton (L-BFGS) steps
+        whose initial inverse Hessian is the factor, so each costs one
+        back-substitution and the curvature seen since the factorisation corrects
+        the stale matrix. With ``allow_reuse`` (a warm start) this begins with the
+        factor left by the previous solve: for a small change of the activations the
+        first step is then the implicit-function predictor.
         """
         x = x.copy()
         reuse = allow_reuse and self._factor_valid
@@ -461,37 +511,53 @@ class Simulator:
         have_hess = not reuse
         res = _max_nodal(g)
         stats = {"iterations": 0, "factorizations": 0, "converged": res <= self.force_tol,
-                 "energy": E, "residual": res, "message": "converged", "projected": 0, "regularized": 0}
+                 "energy": E, "residual": res, "message": "converged", "projected": 0,
+                 "regularized": 0, "stale_steps": 0}
+        # curvature pairs belong to the current factor; they stay valid across warm starts
+        if self._memory is None or self._memory.size != self.lbfgs_memory or not reuse:
+            self._memory = _CurvaturePairs(self.lbfgs_memory)
+        memory = self._memory
+        stale_used = False
         it = 0
         while not stats["converged"] and it < max_iter:
             it += 1
-            if not reuse:
+            quasi = reuse
+            if reuse:
+                p = -memory.apply(g.ravel(), self._factor.solve)
+            else:
                 if not have_hess:
                     E, g = self._evaluate(x, a, loads, want_hess=True)
-                ok = self._factor.factorize(self._data)
+                    have_hess = True
                 stats["factorizations"] += 1
-                p = -self._factor.solve(g.ravel()) if ok else None
-                if p is None or not g.ravel() @ p < 0:
+                if self._try_factorize():
+                    memory.clear()
+                    stale_used = False
+                    p = -self._factor.solve(g.ravel())
+                elif self._factor_valid and not stale_used and self.stale_fallback:
+                    # exact Hessian indefinite here: the last positive definite factor
+                    # (with its curvature pairs) still gives a descent direction
+                    p = -memory.apply(g.ravel(), self._factor.solve)
+                    stale_used = quasi = True
+                    stats["stale_steps"] += 1
+                else:
+                    memory.clear()
                     p = self._regularized_step(x, a, loads, g, stats)
                     if p is None:
                         self._factor_valid = False
                         stats["message"] = "Hessian not positive definite even after projection"
                         break
-                self._factor_valid = True
-            else:
-                p = -self._factor.solve(g.ravel())
-            x_new, E_new = self._line_search(x, E, g, p.reshape(-1, 3), a, loads, res)
+            x_new, E_new, g_new, alpha = self._line_search(x, E, g, p.reshape(-1, 3), a, loads, res)
             if x_new is None:
-                if reuse:           # the stale factor gave no progress: refactor
-                    reuse, have_hess = False, False
+                if quasi:           # the stale factor gave no progress: refactor
+                    reuse = False
                     continue
                 stats["message"] = "line search failed to decrease the energy"
                 break
-            _, g_new = self._evaluate(x_new, a, loads, want_hess=False)
+            memory.push(x_new - x, g_new - g)
             res_new = _max_nodal(g_new)
-            # Keep the factor for the next step (a chord step, one back-substitution)
-            # while steps shrink the residual fast; refactor as soon as they do not.
-            reuse = res_new < (self.chord_ratio if reuse else self.newton_ratio) * res
+            # Reuse the factor while steps shrink the residual fast; refactor as
+            # soon as they do not.
+            reuse = res_new < (self.chord_ratio if quasi else self.newton_ratio) * res
             have_hess = False
             x, E, g, res = x_new, E_new, g_new, res_new
             stats["converged"] = res <= self.force_tol
@@ -518,48 +584,75 @@ class Simulator:
             self._data[:] = exact
             self._data[self._pattern.diag_slots] += tau * np.abs(diag)
             stats["factorizations"] += 1
-            if self._factor.factorize(self._data):
-                p = -self._factor.solve(g.ravel())
-                if g.ravel() @ p < 0:
-                    stats["regularized"] += 1
-                    self._tau = max(tau / 10.0, 1e-6)
-                    return p
+            if self._try_factorize():
+                stats["regularized"] += 1
+                self._tau = max(tau / 3.0, 1e-6)
+                return -self._factor.solve(g.ravel())
             tau *= 10.0
         self._evaluate(x, a, loads, want_hess=True, project=True)
         stats["factorizations"] += 1
         stats["projected"] += 1
-        if not self._factor.factorize(self._data):
+        if not self._try_factorize():
             return None
         return -self._factor.solve(g.ravel())
 
+    def _try_factorize(self) -> bool:
+        """Factor self._data into the spare factor; on success it becomes the current
+        one. On failure (not positive definite) the current factor is untouched."""
+        if not self._spare.factorize(self._data):
+            return False
+        self._factor, self._spare = self._spare, self._factor
+        self._factor_valid = True
+        return True
+
     def _line_search(self, x, E, g, p, a, loads, res, c=1e-4, min_alpha=1e-10):
-        """Backtracking (Armijo) on the energy; inverted states count as +inf."""
+        """Backtracking Armijo line search on the energy; an inverted state (J <= 0)
+        counts as +inf. Returns (x, E, gradient, alpha), or Nones if no step works.
+
+        Once a step is accepted, one cubic interpolation of E along p (from the
+        energies and slopes at both ends) is tried when it predicts a clearly
+        better step: an overshoot, or (at alpha = 1) a step that is still going
+        downhill. It is kept only if it lowers the energy further.
+        """
         slope = float(np.einsum("ij,ij->", g, p))
         alpha = 1.0
         roundoff = 1e-12 * (abs(E) + 1e-12)
         while alpha >= min_alpha:
             x_new = x + alpha * p
-            E_new = self._energy(x_new, a, loads)
-            if np.isfinite(E_new):
+            E_new, g_new = self._evaluate(x_new, a, loads)
+            if g_new is not None:
                 if E_new <= E + c * alpha * slope:
                     if self.line_refine:
-                        curv = E_new - E - slope * alpha
-                        if curv > 0:
-                            aq = -slope * alpha * alpha / (2 * curv)
-                            if 0.05 * alpha < aq < 0.8 * alpha or (alpha == 1.0 and aq > 1.25):
-                                aq = min(aq, 2.0)
-                                x_q = x + aq * p
-                                E_q = self._energy(x_q, a, loads)
-                                if E_q < E_new:
-                                    return x_q, E_q
-                    return x_new, E_new
-                if abs(E_new - E) <= roundoff:
-                    # energy differences are below round-off: judge by the residual
-                    _, g_new = self._evaluate(x_new, a, loads)
-                    if _max_nodal(g_new) < res:
-                        return x_new, E_new
+                        better = self._refine_step(x, E, slope, p, alpha, E_new, g_new, a, loads)
+                        if better is not None:
+                            return better
+                    return x_new, E_new, g_new, alpha
+                if abs(E_new - E) <= roundoff and _max_nodal(g_new) < res:
+                    return x_new, E_new, g_new, alpha   # below round-off: judge by the force
             alpha *= 0.5
-        return None, None
+        return None, None, None, 0.0
+
+    def _refine_step(self, x, E0, d0, p, a1, E1, g1, a, loads):
+        d1 = float(np.einsum("ij,ij->", g1, p))
+        t1 = d0 + d1 - 3.0 * (E1 - E0) / a1
+        disc = t1 * t1 - d0 * d1
+        if disc < 0:
+            return None
+        t2 = np.sqrt(disc)
+        ac = a1 - a1 * (d1 + t2 - t1) / (d1 - d0 + 2.0 * t2)
+        if not np.isfinite(ac):
+            return None
+        if d1 > 0 and 0.05 * a1 < ac < 0.7 * a1:
+            pass                                   # overshoot: the minimum is inside
+        elif d1 < 0 and a1 == 1.0 and ac > 1.3:
+            ac = min(ac, 2.0)                      # still descending at the full step
+        else:
+            return None
+        x_c = x + ac * p
+        E_c, g_c = self._evaluate(x_c, a, loads)
+        if g_c is not None and E_c < E1:
+            return x_c, E_c, g_c, ac
+        return None
 
     # ------------------------------------------------------------ sensitivities
     def fingertip_jacobian(self, res: SolveResult) -> np.ndarray:
@@ -584,11 +677,9 @@ class Simulator:
                              f"(this result: {res.message})")
         x, a = res.x, res.activations
         _, g = self._evaluate(x, a, self._loads(res.forces), want_hess=True)
-        if not self._factor.factorize(self._data):
-            self._factor_valid = False
+        if not self._try_factorize():
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
-        self._factor_valid = True
         lc = self.rest_lengths * (1.0 - a)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
         for t, path in enumerate(self.hand.tendons.values()):
@@ -644,6 +735,37 @@ class Simulator:
         if not np.all(np.isfinite(x)):
             raise ValueError(f"{name} contains NaN or infinity")
         return np.ascontiguousarray(x)
+
+
+class _CurvaturePairs:
+    """L-BFGS memory: the inverse Hessian is the factor's inverse, corrected by the
+    (step, gradient change) pairs seen since (Nocedal & Wright, Alg. 7.4)."""
+
+    def __init__(self, size):
+        self.size = size
+        self.pairs = []
+
+    def clear(self):
+        self.pairs = []
+
+    def push(self, s, y):
+        s, y = s.ravel(), y.ravel()
+        sy = float(s @ y)
+        if self.size and sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
+            self.pairs.append((s, y, 1.0 / sy))
+            del self.pairs[:-self.size]
+
+    def apply(self, g, solve):
+        q = g.copy()
+        alphas = []
+        for s, y, rho in reversed(self.pairs):
+            al = rho * float(s @ q)
+            q -= al * y
+            alphas.append(al)
+        r = solve(q)
+        for (s, y, rho), al in zip(self.pairs, reversed(alphas)):
+            r += s * (al - rho * float(y @ r))
+        return r
 
 
 def _max_nodal(g) -> float:

@@ -272,3 +272,23 @@ def test_tendon_energy_is_the_unilateral_spring(finger):
     expected = 0.5 * sim.tendon_stiffness * (0.2 * sim.rest_lengths[0]) ** 2
     assert sim.energy(x, a) == pytest.approx(expected, rel=1e-12)
     np.testing.assert_allclose(sim.tendon_tensions(x, a), [sim.tendon_stiffness * 0.2 * sim.rest_lengths[0], 0])
+
+
+def test_parallel_kernels_match_the_serial_reference(four_finger_sim):
+    sim = four_finger_sim
+    x = sim.solve(np.linspace(0, 0.4, 10)).x
+    a = np.zeros(10)
+    E_fast, g_fast = sim._evaluate(x, a, sim._loads(None), want_hess=True)
+    fast = sim._data.copy()
+    grad = np.zeros_like(x)
+    data = sim._base_data.copy()
+    E_ref = fem.elastic_gradient_hessian(x, sim._tets, sim._Dm_inv, sim._vol, sim._mu, sim._lam,
+                                         grad, data, sim._elem_slots, True, False)
+    fem.tendon_terms(x, sim._path_nodes, sim._path_ptr, sim.rest_lengths, a, sim.tendon_stiffness,
+                     grad, sim._tendon_hess, True)
+    fem.scatter_add(sim._tendon_hess, sim._tendon_slots, data)
+    d = x[sim._pins] - sim.rest[sim._pins]
+    grad[sim._pins] += sim.pin_stiffness * d
+    grad -= sim._loads(None)
+    np.testing.assert_allclose(g_fast, grad, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(fast, data, rtol=1e-10, atol=1e-6)
