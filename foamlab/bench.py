@@ -118,19 +118,20 @@ def _time_breakdown(sim, a, repeats=20):
     }
 
 
-def run_benchmark(n_solves=20, n_steps=40, n_baseline=5, seed=0, linear_solver="cholmod"):
+def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver="cholmod"):
     """Run the benchmark and return its figures as a dict (times in ms)."""
     hand = hands.four_finger()
     sim = Simulator(hand, linear_solver=linear_solver)
     rng = np.random.default_rng(seed)
     sim.solve(rng.uniform(0, 0.5, hand.n_tendons))              # compile the kernels
     targets = [rng.uniform(0, 0.5, hand.n_tendons) for _ in range(n_solves)]
-    t_rest, it_rest = [], []
+    t_rest, it_rest, fac_rest = [], [], []
     for a in targets:
         t0 = time.perf_counter()
         res = sim.solve(a)
         t_rest.append(time.perf_counter() - t0)
         it_rest.append(res.iterations)
+        fac_rest.append(res.factorizations)
         if not res.converged:
             raise RuntimeError(f"benchmark solve did not converge: {res.message}")
     seq = _slider_sequence(hand.n_tendons, n_steps, rng, targets[-1])
@@ -164,6 +165,7 @@ def run_benchmark(n_solves=20, n_steps=40, n_baseline=5, seed=0, linear_solver="
         "machine": f"{platform.processor() or platform.machine()}, python {platform.python_version()}",
         "linear_solver": linear_solver,
         "solve_from_rest_ms": ms(t_rest), "solve_from_rest_iterations": float(np.median(it_rest)),
+        "solve_from_rest_factorizations": float(np.median(fac_rest)),
         "slider_step_ms": ms(t_step), "slider_step_iterations": float(np.median(it_step)),
         "slider_step_factorizations": float(np.median(fac_step)),
         "baseline_solve_from_rest_ms": ms(b_rest), "baseline_solve_from_rest_iterations": float(np.median(bi_rest)),
@@ -178,7 +180,7 @@ def run_benchmark(n_solves=20, n_steps=40, n_baseline=5, seed=0, linear_solver="
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--solves", type=int, default=20, help="solves from rest")
-    parser.add_argument("--steps", type=int, default=40, help="slider steps")
+    parser.add_argument("--steps", type=int, default=100, help="slider steps")
     parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--linear-solver", default="cholmod", choices=["cholmod", "qdldl"])
@@ -189,14 +191,17 @@ def main(argv=None):
         args.solves, args.steps, args.baseline = 3, 5, 1
     r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver)
     print(f"foamlab.bench  {r['hand']}  ({r['machine']}, linear solver {r['linear_solver']})")
-    print(f"{'':28s}{'foamlab':>12s}{'baseline':>12s}{'speed-up':>10s}")
-    print(f"{'solve from rest, median':28s}{r['solve_from_rest_ms']:10.1f}ms{r['baseline_solve_from_rest_ms']:10.1f}ms"
+    print(f"{'':30s}{'foamlab':>12s}{'baseline':>12s}{'speed-up':>10s}")
+    print(f"{'solve from rest, median':30s}{r['solve_from_rest_ms']:10.1f}ms{r['baseline_solve_from_rest_ms']:10.1f}ms"
           f"{r['speedup_solve_from_rest']:9.1f}x")
-    print(f"{'  Newton iterations':28s}{r['solve_from_rest_iterations']:12.0f}{r['baseline_solve_from_rest_iterations']:12.0f}")
-    print(f"{'slider step, median':28s}{r['slider_step_ms']:10.1f}ms{r['baseline_slider_step_ms']:10.1f}ms"
+    print(f"{'  iterations (factorisations)':30s}{r['solve_from_rest_iterations']:6.0f} ({r['solve_from_rest_factorizations']:3.0f})"
+          f"{r['baseline_solve_from_rest_iterations']:7.0f} ({r['baseline_solve_from_rest_iterations']:3.0f})")
+    print(f"{'slider step, median':30s}{r['slider_step_ms']:10.1f}ms{r['baseline_slider_step_ms']:10.1f}ms"
           f"{r['speedup_slider_step']:9.1f}x")
-    print(f"{'  Newton iterations':28s}{r['slider_step_iterations']:12.0f}{r['baseline_slider_step_iterations']:12.0f}"
-          f"   ({r['slider_step_factorizations']:.0f} factorisations)")
+    print(f"{'  iterations (factorisations)':30s}{r['slider_step_iterations']:6.0f} ({r['slider_step_factorizations']:3.0f})"
+          f"{r['baseline_slider_step_iterations']:7.0f} ({r['baseline_slider_step_iterations']:3.0f})")
+    print("  (foamlab's iterations include quasi-Newton steps on a reused factorisation;")
+    print("   the baseline factors the Hessian at every Newton iteration)")
     print("one Newton iteration, where the time goes:")
     for k, v in r["one_iteration"].items():
         print(f"  {k:32s}{v:8.2f} ms")

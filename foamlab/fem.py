@@ -244,6 +244,12 @@ def _element_hessian(g, h, V, mu, lam, c, He):
                     He[3 * a + i, 3 * b + k] = V * v
 
 
+#: Segments shorter than this (m) use a smooth length (|d|^2 + delta^2) / (2 delta): |d|
+#: has a kink at d = 0, which a tendon can reach when the surface under it folds. The
+#: two agree in value and slope at |d| = delta; longer segments are exactly |d|.
+SEGMENT_SMOOTHING = 1e-6
+
+
 @njit(cache=True)
 def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, hess_out, want_hess):
     """Unilateral tendon springs. Returns (energy, lengths); adds into ``grad``.
@@ -271,9 +277,16 @@ def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, he
             d1 = x[b, 1] - x[a, 1]
             d2 = x[b, 2] - x[a, 2]
             L = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            seg_len[q] = L
-            length += L
-            u[q, 0], u[q, 1], u[q, 2] = d0 / L, d1 / L, d2 / L
+            if L >= SEGMENT_SMOOTHING:
+                seg_len[q] = L
+                length += L
+                u[q, 0], u[q, 1], u[q, 2] = d0 / L, d1 / L, d2 / L
+            else:
+                seg_len[q] = -1.0    # marks the smoothed branch: d2l/dd2 = I / delta
+                length += (L * L + SEGMENT_SMOOTHING * SEGMENT_SMOOTHING) / (2 * SEGMENT_SMOOTHING)
+                u[q, 0] = d0 / SEGMENT_SMOOTHING
+                u[q, 1] = d1 / SEGMENT_SMOOTHING
+                u[q, 2] = d2 / SEGMENT_SMOOTHING
             for i in range(3):
                 dl[q, i] -= u[q, i]
                 dl[q + 1, i] += u[q, i]
@@ -296,10 +309,11 @@ def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, he
                     for c in range(size):
                         block[r, c] = k * flat[r] * flat[c]
                 for q in range(m - 1):
-                    coef = k * stretch / seg_len[q]
+                    smoothed = seg_len[q] < 0.0
+                    coef = k * stretch / (SEGMENT_SMOOTHING if smoothed else seg_len[q])
                     for i in range(3):
                         for j in range(3):
-                            v = coef * ((1.0 if i == j else 0.0) - u[q, i] * u[q, j])
+                            v = coef * ((1.0 if i == j else 0.0) - (0.0 if smoothed else u[q, i] * u[q, j]))
                             block[3 * q + i, 3 * q + j] += v
                             block[3 * (q + 1) + i, 3 * (q + 1) + j] += v
                             block[3 * q + i, 3 * (q + 1) + j] -= v
@@ -431,3 +445,4 @@ def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
                         values[e, k] = V * v
                         k += 1
     return ok.all()
+

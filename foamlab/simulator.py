@@ -320,12 +320,17 @@ class Simulator:
         grad[self._pins] += self.pin_stiffness * d
         grad -= f_const
         if want_hess:
-            fem.element_hessians_upper(x, self._tets, self._Dm_inv, self._vol, self._mu,
-                                       self._lam, self._elem_values)
-            self._data[:] = self._base_data
-            fem.scatter_add(self._elem_values.reshape(-1), self._upper_slots, self._data)
-            fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
+            self._assemble_hessian(x)
         return E, grad
+
+    def _assemble_hessian(self, x):
+        """Exact Hessian values into self._data (the tendon blocks must be current:
+        tendon_terms with want_hess=True has just run at x)."""
+        fem.element_hessians_upper(x, self._tets, self._Dm_inv, self._vol, self._mu,
+                                   self._lam, self._elem_values)
+        self._data[:] = self._base_data
+        fem.scatter_add(self._elem_values.reshape(-1), self._upper_slots, self._data)
+        fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
 
     def _evaluate_projected(self, x, a, f_const):
         """As _evaluate(want_hess=True), with element stress derivatives projected to
@@ -383,10 +388,13 @@ class Simulator:
         return (U + sp.triu(U, 1).T).tocsc()
 
     def tendon_lengths(self, x) -> np.ndarray:
-        """Current length l(x) of each tendon (m)."""
+        """Current length l(x) of each tendon (m), as the energy sees it (segments
+        shorter than fem.SEGMENT_SMOOTHING = 1 um are smoothed)."""
         x = self._check_x(x)
-        return np.array([np.linalg.norm(np.diff(x[p], axis=0), axis=1).sum()
-                         for p in self.hand.tendons.values()])
+        _, lengths = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths,
+                                      np.zeros(self.hand.n_tendons), self.tendon_stiffness,
+                                      np.zeros_like(x), self._tendon_hess, False)
+        return lengths
 
     def tendon_tensions(self, x, activations) -> np.ndarray:
         """Tension k_t max(0, l - l_c) of each tendon (N)."""
@@ -526,7 +534,9 @@ class Simulator:
                 p = -memory.apply(g.ravel(), self._factor.solve)
             else:
                 if not have_hess:
-                    E, g = self._evaluate(x, a, loads, want_hess=True)
+                    fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
+                                     self.tendon_stiffness, np.zeros_like(x), self._tendon_hess, True)
+                    self._assemble_hessian(x)
                     have_hess = True
                 stats["factorizations"] += 1
                 if self._try_factorize():
@@ -629,6 +639,8 @@ class Simulator:
                     return x_new, E_new, g_new, alpha
                 if abs(E_new - E) <= roundoff and _max_nodal(g_new) < res:
                     return x_new, E_new, g_new, alpha   # below round-off: judge by the force
+                # minimum of the quadratic through E(0), E'(0) and E(alpha), kept
+                # within [0.1, 0.5] alpha (the usual safeguard)
             alpha *= 0.5
         return None, None, None, 0.0
 
@@ -681,13 +693,15 @@ class Simulator:
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
         lc = self.rest_lengths * (1.0 - a)
+        lengths = self.tendon_lengths(x)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
         for t, path in enumerate(self.hand.tendons.values()):
             d = np.diff(x[path], axis=0)
             length = np.linalg.norm(d, axis=1)
-            if length.sum() <= lc[t]:
+            if lengths[t] <= lc[t]:
                 continue
-            u = d / length[:, None]
+            delta = fem.SEGMENT_SMOOTHING
+            u = d / np.where(length >= delta, length, delta)[:, None]
             dl = np.zeros((len(path), 3))
             dl[:-1] -= u
             dl[1:] += u

@@ -41,6 +41,7 @@ def test_four_finger_hand_matches_the_paper(four_finger):
     surface = set(hand.faces.ravel().tolist())
     for name, path in hand.tendons.items():
         assert set(path.tolist()) <= surface, name
+        assert hand.nodes[path[0], 2] > 0.09           # it starts near the fingertip
     assert np.all(hand.tendon_rest_lengths > 0.05)
     # fingertips sit at the top of the fingers
     assert np.all(hand.rest_fingertips()[:, 2] > 0.09)

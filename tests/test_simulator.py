@@ -137,10 +137,42 @@ def test_every_tendon_at_half_contraction_converges(four_finger_sim):
     assert np.all(res.tendon_tensions > 0)
 
 
-def test_random_large_contractions_converge(four_finger_sim):
+def test_random_contractions_over_the_whole_range_converge(four_finger_sim):
     rng = np.random.default_rng(7)
-    for _ in range(4):
-        assert four_finger_sim.solve(rng.uniform(0, 0.7, 10)).converged
+    for _ in range(6):
+        res = four_finger_sim.solve(rng.uniform(0, 1, 10))
+        assert res.converged, res.message
+
+
+def test_a_collapsed_tendon_segment_keeps_the_energy_smooth():
+    """When the surface under a tendon folds, two path nodes can meet; |d| has a kink
+    there, so segments shorter than 1 um use a smooth length (value and slope match)."""
+    from foamlab.fem import SEGMENT_SMOOTHING as delta
+
+    x = np.array([[0.0, 0, 0], [3e-7, -2e-7, 1e-7], [0.01, 0, 0.005]])
+    nodes, ptr = np.arange(3), np.array([0, 3])
+    rest = np.array([0.02])
+    act = np.array([0.9])
+
+    def energy_grad(y):
+        grad = np.zeros_like(y)
+        E, _ = fem.tendon_terms(y, nodes, ptr, rest, act, 1e5, grad, np.zeros(81), False)
+        return E, grad
+
+    E, g = energy_grad(x)
+    h = 1e-10
+    for k in range(3):
+        xp, xm = x.copy(), x.copy()
+        xp[1, k] += h
+        xm[1, k] -= h
+        fd = (energy_grad(xp)[0] - energy_grad(xm)[0]) / (2 * h)
+        assert fd == pytest.approx(g[1, k], rel=1e-5, abs=1e-8)
+    for L in (0.5 * delta, delta * (1 - 1e-9), delta, 2 * delta):   # continuous at the switch
+        y = x.copy()
+        y[1] = [L, 0, 0]
+        seg = (L * L + delta * delta) / (2 * delta) if L < delta else L
+        _, lengths = fem.tendon_terms(y, nodes, ptr, rest, act, 1e5, np.zeros_like(y), np.zeros(81), False)
+        assert lengths[0] == pytest.approx(seg + np.linalg.norm(y[2] - y[1]), rel=1e-12)
 
 
 def test_warm_start_agrees_with_cold_start(four_finger_sim):
