@@ -45,7 +45,9 @@ class SolveResult:
     ``fingertips`` is (n_fingers, 3) in metres, in ``hand.fingertips`` order;
     ``fingertips.ravel()`` matches the rows of :meth:`Simulator.fingertip_jacobian`.
     ``residual`` is the largest nodal force imbalance |dE/dx_i| in N; the solve
-    converged when it is below the simulator's ``force_tol``.
+    converged when it is below the simulator's ``force_tol``. ``iterations`` counts
+    every step (Newton steps and quasi-Newton steps on a reused factorisation);
+    ``factorizations`` counts Hessian factorisations, the expensive part.
     """
 
     x: np.ndarray
@@ -240,7 +242,9 @@ class Simulator:
         # old value lets the next step reuse the factor; quasi-Newton steps on a
         # reused factor continue while each cuts it below ``chord_ratio`` times.
         self.newton_ratio = 0.5
-        self.chord_ratio = 0.9
+        self.chord_ratio = 1.0
+        #: ... and at most this many quasi-Newton steps in a row
+        self.max_quasi_steps = 10
         #: curvature pairs kept for the quasi-Newton (L-BFGS) steps on a reused factor
         self.lbfgs_memory = 8
         #: try one cubic-interpolation step after an accepted line-search step
@@ -419,13 +423,18 @@ class Simulator:
             its activations seed the load continuation, if one is needed).
         forces : optional (n_nodes, 3) external nodal forces in N.
         strict : raise SolverError if not converged (default: the simulator's setting).
-        max_iter : Newton iterations per stage (default: the simulator's setting).
+        max_iter : iterations per continuation stage (default: the simulator's setting).
 
-        Newton's method with the exact Hessian, a backtracking Armijo line search on
-        the energy that also rejects element inversion (J <= 0), per-element PSD
-        projection only when the exact Hessian is indefinite or gives no descent,
-        and load continuation (sub-stepping the activations from the start state)
-        when plain Newton fails. Converged means max_i |dE/dx_i| <= force_tol.
+        Newton's method with the exact Hessian and a backtracking Armijo line search
+        on the energy that also rejects element inversion (J <= 0). Where the exact
+        Hessian is not positive definite (its Cholesky factorisation fails) the step
+        comes from the last good factorisation, else from H + tau diag(H), and as a
+        last resort from a per-element projection of dP/dF to PSD. While steps
+        converge fast, the factorisation is reused for quasi-Newton (L-BFGS) steps;
+        a warm start begins with the previous solve's factorisation (for a small
+        change this first step is the implicit-function predictor). If this fails,
+        load continuation sub-steps the activations from the start state.
+        Converged means max_i |dE/dx_i| <= force_tol (default 1e-5 N).
 
         Example
         -------
@@ -526,6 +535,7 @@ class Simulator:
             self._memory = _CurvaturePairs(self.lbfgs_memory)
         memory = self._memory
         stale_used = False
+        quasi_run = 0
         it = 0
         while not stats["converged"] and it < max_iter:
             it += 1
@@ -567,7 +577,9 @@ class Simulator:
             res_new = _max_nodal(g_new)
             # Reuse the factor while steps shrink the residual fast; refactor as
             # soon as they do not.
-            reuse = res_new < (self.chord_ratio if quasi else self.newton_ratio) * res
+            quasi_run = quasi_run + 1 if quasi else 0
+            reuse = res_new < (self.chord_ratio if quasi else self.newton_ratio) * res \
+                and quasi_run < self.max_quasi_steps
             have_hess = False
             x, E, g, res = x_new, E_new, g_new, res_new
             stats["converged"] = res <= self.force_tol
