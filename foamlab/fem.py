@@ -83,6 +83,29 @@ def _inv_transpose(F, J, C):
     C[2, 2] = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * r
 
 
+@njit(cache=True, inline="always")
+def _energy_density(F, logJ, mu, lam):
+    """W(F) = mu/2 (tr(F^T F) - 3) - mu ln J + lambda/2 (ln J)^2."""
+    I1 = 0.0
+    for i in range(3):
+        for j in range(3):
+            I1 += F[i, j] * F[i, j]
+    return 0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ
+
+
+@njit(cache=True, inline="always")
+def _node_forces(F, FinvT, g, logJ, mu, lam, V, h, out):
+    """Element forces V P g_a into out (4, 3), and h_a = F^-T g_a into h.
+    P = mu (F - F^-T) + lambda ln J F^-T, so P g_a = mu F g_a + (lambda ln J - mu) h_a."""
+    s_ = lam * logJ - mu
+    for a in range(4):
+        for i in range(3):
+            ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
+            fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
+            h[a, i] = ha
+            out[a, i] = V * (mu * fa + s_ * ha)
+
+
 @njit(cache=True)
 def elastic_energy(x, tets, Dm_inv, vol, mu, lam):
     """Total Neo-Hookean energy, or +inf if any element is inverted (J <= 0)."""
@@ -93,12 +116,7 @@ def elastic_energy(x, tets, Dm_inv, vol, mu, lam):
         J = _det3(F)
         if J <= 0.0:
             return np.inf
-        I1 = 0.0
-        for i in range(3):
-            for j in range(3):
-                I1 += F[i, j] * F[i, j]
-        logJ = np.log(J)
-        total += vol[e] * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        total += vol[e] * _energy_density(F, np.log(J), mu, lam)
     return total
 
 
@@ -174,6 +192,7 @@ def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, w
     FinvT = np.empty((3, 3))
     g = np.empty((4, 3))
     h = np.empty((4, 3))
+    f_e = np.empty((4, 3))
     He = np.empty((12, 12))
     for e in range(tets.shape[0]):
         tet = tets[e]
@@ -183,51 +202,36 @@ def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, w
             return np.inf
         _inv_transpose(F, J, FinvT)
         logJ = np.log(J)
-        I1 = 0.0
-        for i in range(3):
-            for j in range(3):
-                I1 += F[i, j] * F[i, j]
         V = vol[e]
-        total += V * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        total += V * _energy_density(F, logJ, mu, lam)
         _shape_gradients(Dm_inv[e], g)
-        # first Piola-Kirchhoff stress P = mu (F - F^-T) + lambda ln J F^-T; the force
-        # on node a is V P g_a, and P g_a = mu F g_a + (lambda ln J - mu) h_a
-        s_ = lam * logJ - mu
+        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, f_e)
         for a in range(4):
-            node = tet[a]
             for i in range(3):
-                ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
-                fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
-                h[a, i] = ha
-                grad[node, i] += V * (mu * fa + s_ * ha)
+                grad[tet[a], i] += f_e[a, i]
         if not want_hess:
             continue
         c = mu - lam * logJ
-        base = 144 * e
+        _element_hessian(g, h, V, mu, lam, c, He)
         if project:
-            _element_hessian(g, h, V, mu, lam, c, He)
             _project_element(He, F, g, V, mu, lam, c)
-            for r in range(12):
-                for q in range(12):
-                    slot = slots[base + 12 * r + q]
-                    if slot >= 0:
-                        data[slot] += He[r, q]
-            continue
-        # Only the blocks that land in the stored upper triangle: block (a, b) with
-        # node tet[a] < tet[b], and the upper half of the diagonal blocks.
-        for a in range(4):
-            for b in range(4):
-                if tet[a] > tet[b]:
-                    continue
-                gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
-                for i in range(3):
-                    k0 = i if a == b else 0
-                    for k in range(k0, 3):
-                        v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
-                        if i == k:
-                            v += gg
-                        data[slots[base + 12 * (3 * a + i) + 3 * b + k]] += V * v
+        base = 144 * e
+        for r in range(12):
+            for q in range(12):
+                slot = slots[base + 12 * r + q]
+                if slot >= 0:
+                    data[slot] += He[r, q]
     return total
+
+
+@njit(cache=True, inline="always")
+def _hessian_entry(h, a, b, i, k, gg, lam, c):
+    """Entry (i, k) of the Hessian block between element nodes a and b, divided by V:
+    mu (g_a . g_b) delta_ik + lambda h_ai h_bk + c h_bi h_ak (gg = mu g_a . g_b)."""
+    v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
+    if i == k:
+        v += gg
+    return v
 
 
 @njit(cache=True, inline="always")
@@ -238,10 +242,7 @@ def _element_hessian(g, h, V, mu, lam, c, He):
             gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
             for i in range(3):
                 for k in range(3):
-                    v = lam * h[a, i] * h[b, k] + c * h[b, i] * h[a, k]
-                    if i == k:
-                        v += gg
-                    He[3 * a + i, 3 * b + k] = V * v
+                    He[3 * a + i, 3 * b + k] = V * _hessian_entry(h, a, b, i, k, gg, lam, c)
 
 
 #: Segments shorter than this (m) use a smooth length (|d|^2 + delta^2) / (2 delta): |d|
@@ -346,6 +347,7 @@ def element_forces(x, tets, Dm_inv, vol, mu, lam, forces):
         F = np.empty((3, 3))
         FinvT = np.empty((3, 3))
         g = np.empty((4, 3))
+        h = np.empty((4, 3))
         tet = tets[e]
         _deformation_gradient(x, tet, Dm_inv[e], F)
         J = _det3(F)
@@ -354,19 +356,10 @@ def element_forces(x, tets, Dm_inv, vol, mu, lam, forces):
             continue
         _inv_transpose(F, J, FinvT)
         logJ = np.log(J)
-        I1 = 0.0
-        for i in range(3):
-            for j in range(3):
-                I1 += F[i, j] * F[i, j]
         V = vol[e]
-        energies[e] = V * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        energies[e] = V * _energy_density(F, logJ, mu, lam)
         _shape_gradients(Dm_inv[e], g)
-        s_ = lam * logJ - mu
-        for a in range(4):
-            for i in range(3):
-                ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
-                fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
-                forces[e, a, i] = V * (mu * fa + s_ * ha)
+        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, forces[e])
     return energies.sum()
 
 
@@ -439,10 +432,7 @@ def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
                 for i in range(3):
                     k0 = i if a == b else 0
                     for q in range(k0, 3):
-                        v = lam * h[a, i] * h[b, q] + c * h[b, i] * h[a, q]
-                        if i == q:
-                            v += gg
-                        values[e, k] = V * v
+                        values[e, k] = V * _hessian_entry(h, a, b, i, q, gg, lam, c)
                         k += 1
     return ok.all()
 

@@ -317,12 +317,7 @@ class Simulator:
             return np.inf, None
         grad = np.zeros((self.n_nodes, 3))
         fem.gather_forces(self._tets, self._elem_forces, grad)
-        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
-                                 self.tendon_stiffness, grad, self._tendon_hess, want_hess)
-        d = x[self._pins] - self.rest[self._pins]
-        E += Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
-        grad[self._pins] += self.pin_stiffness * d
-        grad -= f_const
+        E += self._tendons_pins_loads(x, a, f_const, grad, want_hess)
         if want_hess:
             self._assemble_hessian(x)
         return E, grad
@@ -346,14 +341,18 @@ class Simulator:
                                          True, True)
         if not np.isfinite(E):
             return np.inf, None
-        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
-                                 self.tendon_stiffness, grad, self._tendon_hess, True)
-        d = x[self._pins] - self.rest[self._pins]
-        E += Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
-        grad[self._pins] += self.pin_stiffness * d
-        grad -= f_const
+        E += self._tendons_pins_loads(x, a, f_const, grad, True)
         fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
         return E, grad
+
+    def _tendons_pins_loads(self, x, a, f_const, grad, want_hess):
+        """Tendon, pin and load energies; their gradients are added into grad."""
+        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
+                                 self.tendon_stiffness, grad, self._tendon_hess, want_hess)
+        d = x[self._pins] - self.rest[self._pins]
+        grad[self._pins] += self.pin_stiffness * d
+        grad -= f_const
+        return Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
 
     def _energy(self, x, a, f_const):
         E = fem.elastic_energy(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam)
