@@ -18,7 +18,7 @@ and, per tendon (a polyline through mesh nodes with current length l(x)),
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 __all__ = [
     "rest_shape_operators",
@@ -187,34 +187,20 @@ def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, w
     ``project`` the element Hessian is clamped to positive semi-definite (slow path,
     used only when the exact global Hessian is not positive definite).
     """
-    total = 0.0
+    total = element_forces(x, tets, Dm_inv, vol, mu, lam, grad)
+    if not want_hess or not np.isfinite(total):
+        return total
     F = np.empty((3, 3))
     FinvT = np.empty((3, 3))
     g = np.empty((4, 3))
     h = np.empty((4, 3))
-    f_e = np.empty((4, 3))
     He = np.empty((12, 12))
     for e in range(tets.shape[0]):
-        tet = tets[e]
-        _deformation_gradient(x, tet, Dm_inv[e], F)
-        J = _det3(F)
-        if J <= 0.0:
-            return np.inf
-        _inv_transpose(F, J, FinvT)
-        logJ = np.log(J)
-        V = vol[e]
-        total += V * _energy_density(F, logJ, mu, lam)
-        _shape_gradients(Dm_inv[e], g)
-        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, f_e)
-        for a in range(4):
-            for i in range(3):
-                grad[tet[a], i] += f_e[a, i]
-        if not want_hess:
-            continue
-        c = mu - lam * logJ
-        _element_hessian(g, h, V, mu, lam, c, He)
+        J = _kinematics(x, tets[e], Dm_inv[e], F, FinvT, g, h)
+        c = mu - lam * np.log(J)
+        _element_hessian(g, h, vol[e], mu, lam, c, He)
         if project:
-            _project_element(He, F, g, V, mu, lam, c)
+            _project_element(He, F, g, vol[e], mu, lam, c)
         base = 144 * e
         for r in range(12):
             for q in range(12):
@@ -222,6 +208,22 @@ def elastic_gradient_hessian(x, tets, Dm_inv, vol, mu, lam, grad, data, slots, w
                 if slot >= 0:
                     data[slot] += He[r, q]
     return total
+
+
+@njit(cache=True, inline="always")
+def _kinematics(x, tet, Dm_inv_e, F, FinvT, g, h):
+    """F, F^-T, the shape gradients g_a and h_a = F^-T g_a of one element (into the
+    given arrays); returns J = det F (the rest is unset if J <= 0)."""
+    _deformation_gradient(x, tet, Dm_inv_e, F)
+    J = _det3(F)
+    if J <= 0.0:
+        return J
+    _inv_transpose(F, J, FinvT)
+    _shape_gradients(Dm_inv_e, g)
+    for a in range(4):
+        for i in range(3):
+            h[a, i] = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
+    return J
 
 
 @njit(cache=True, inline="always")
@@ -334,43 +336,36 @@ def scatter_add(values, target_index, out):
 
 
 # --------------------------------------------------------------------------------------
-# Parallel kernels (numba prange): per-element work in parallel, then a serial
-# accumulation, so no two threads ever write the same node or matrix entry.
+# The element kernels of the solver's hot path. They are serial on purpose: numba's
+# parallel loops won ~10 % on an idle 2-core machine but lost 2x as soon as another
+# process (a browser rendering meshcat, a second Dask worker) shared the cores.
 
-@njit(cache=True, parallel=True)
-def element_forces(x, tets, Dm_inv, vol, mu, lam, forces):
-    """Neo-Hookean energy (inf if any element is inverted) and the elastic force
-    contributions dW/dx_a of each element into ``forces`` (n_tets, 4, 3)."""
-    n = tets.shape[0]
-    energies = np.zeros(n)
-    for e in prange(n):
-        F = np.empty((3, 3))
-        FinvT = np.empty((3, 3))
-        g = np.empty((4, 3))
-        h = np.empty((4, 3))
+@njit(cache=True)
+def element_forces(x, tets, Dm_inv, vol, mu, lam, grad):
+    """Neo-Hookean energy (inf if any element is inverted); adds dE_foam/dx into
+    ``grad`` (n_nodes, 3)."""
+    F = np.empty((3, 3))
+    FinvT = np.empty((3, 3))
+    g = np.empty((4, 3))
+    h = np.empty((4, 3))
+    f_e = np.empty((4, 3))
+    total = 0.0
+    for e in range(tets.shape[0]):
         tet = tets[e]
         _deformation_gradient(x, tet, Dm_inv[e], F)
         J = _det3(F)
         if J <= 0.0:
-            energies[e] = np.inf
-            continue
+            return np.inf
         _inv_transpose(F, J, FinvT)
         logJ = np.log(J)
         V = vol[e]
-        energies[e] = V * _energy_density(F, logJ, mu, lam)
+        total += V * _energy_density(F, logJ, mu, lam)
         _shape_gradients(Dm_inv[e], g)
-        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, forces[e])
-    return energies.sum()
-
-
-@njit(cache=True)
-def gather_forces(tets, forces, grad):
-    """grad[tets[e, a]] += forces[e, a]."""
-    for e in range(tets.shape[0]):
+        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, f_e)
         for a in range(4):
-            node = tets[e, a]
             for i in range(3):
-                grad[node, i] += forces[e, a, i]
+                grad[tet[a], i] += f_e[a, i]
+    return total
 
 
 def upper_entry_slots(tets, full_slots):
@@ -384,6 +379,7 @@ def upper_entry_slots(tets, full_slots):
 
 @njit(cache=True)
 def _fill_upper_slots(tets, full_slots, out):
+    # the same (a, b, i, q) order as element_hessians_upper writes its values in
     for e in range(tets.shape[0]):
         tet = tets[e]
         k = 0
@@ -398,31 +394,23 @@ def _fill_upper_slots(tets, full_slots, out):
                         k += 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
     """The 78 upper-triangle entries of each element's exact Neo-Hookean Hessian
-    (see :func:`elastic_gradient_hessian` for the block formula) into ``values``.
-    Returns False if an element is inverted."""
-    n = tets.shape[0]
-    ok = np.ones(n, dtype=np.bool_)
-    for e in prange(n):
-        F = np.empty((3, 3))
-        FinvT = np.empty((3, 3))
-        g = np.empty((4, 3))
-        h = np.empty((4, 3))
+    (see :func:`elastic_gradient_hessian` for the block formula) into ``values``
+    (n_tets, 78), in the order of :func:`upper_entry_slots`. Returns False if an
+    element is inverted."""
+    F = np.empty((3, 3))
+    FinvT = np.empty((3, 3))
+    g = np.empty((4, 3))
+    h = np.empty((4, 3))
+    for e in range(tets.shape[0]):
         tet = tets[e]
-        _deformation_gradient(x, tet, Dm_inv[e], F)
-        J = _det3(F)
+        J = _kinematics(x, tet, Dm_inv[e], F, FinvT, g, h)
         if J <= 0.0:
-            ok[e] = False
-            continue
-        _inv_transpose(F, J, FinvT)
+            return False
         c = mu - lam * np.log(J)
         V = vol[e]
-        _shape_gradients(Dm_inv[e], g)
-        for a in range(4):
-            for i in range(3):
-                h[a, i] = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
         k = 0
         for a in range(4):
             for b in range(4):
@@ -434,5 +422,51 @@ def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
                     for q in range(k0, 3):
                         values[e, k] = V * _hessian_entry(h, a, b, i, q, gg, lam, c)
                         k += 1
-    return ok.all()
+    return True
 
+@njit(cache=True)
+def pins_and_loads(x, rest, pins, pin_stiffness, loads, grad):
+    """Pin springs k_p/2 |x_i - X_i|^2 and the potential -f . x of constant nodal
+    loads (gravity plus external forces): returns their energy, adds their gradient."""
+    energy = 0.0
+    for p in range(pins.shape[0]):
+        i = pins[p]
+        for k in range(3):
+            d = x[i, k] - rest[i, k]
+            energy += 0.5 * pin_stiffness * d * d
+            grad[i, k] += pin_stiffness * d
+    for i in range(x.shape[0]):
+        for k in range(3):
+            energy -= loads[i, k] * x[i, k]
+            grad[i, k] -= loads[i, k]
+    return energy
+
+
+@njit(cache=True)
+def max_nodal_norm(g):
+    """max_i |g_i| over the rows of an (n, 3) array."""
+    best = 0.0
+    for i in range(g.shape[0]):
+        v = g[i, 0] * g[i, 0] + g[i, 1] * g[i, 1] + g[i, 2] * g[i, 2]
+        if v > best:
+            best = v
+    return np.sqrt(best)
+
+
+@njit(cache=True)
+def lbfgs_first_loop(S, Y, rho, order, q, alphas):
+    """Nocedal & Wright Alg. 7.4, first loop (newest pair first), in place on q."""
+    for j in range(order.shape[0] - 1, -1, -1):
+        k = order[j]
+        al = rho[k] * np.dot(S[k], q)
+        alphas[k] = al
+        q -= al * Y[k]
+
+
+@njit(cache=True)
+def lbfgs_second_loop(S, Y, rho, order, r, alphas):
+    """... and the second loop (oldest pair first), in place on r."""
+    for j in range(order.shape[0]):
+        k = order[j]
+        beta = rho[k] * np.dot(Y[k], r)
+        r += (alphas[k] - beta) * S[k]

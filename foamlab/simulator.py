@@ -295,7 +295,6 @@ class Simulator:
         self._tendon_hess = np.zeros(sum((3 * len(p)) ** 2 for p in paths))
         self._upper_slots = fem.upper_entry_slots(self._tets, self._elem_slots).reshape(-1)
         self._elem_values = np.zeros((self._tets.shape[0], 78))
-        self._elem_forces = np.zeros((self._tets.shape[0], 4, 3))
         self._data = np.zeros(self._pattern.nnz)
         # Two factors with the same symbolic analysis: a refactorisation goes into the
         # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
@@ -311,12 +310,10 @@ class Simulator:
         self._data. Returns (inf, None) for an inverted state."""
         if project:
             return self._evaluate_projected(x, a, f_const)
-        E = fem.element_forces(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam,
-                               self._elem_forces)
+        grad = np.zeros((self.n_nodes, 3))
+        E = fem.element_forces(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam, grad)
         if not np.isfinite(E):
             return np.inf, None
-        grad = np.zeros((self.n_nodes, 3))
-        fem.gather_forces(self._tets, self._elem_forces, grad)
         E += self._tendons_pins_loads(x, a, f_const, grad, want_hess)
         if want_hess:
             self._assemble_hessian(x)
@@ -349,19 +346,13 @@ class Simulator:
         """Tendon, pin and load energies; their gradients are added into grad."""
         Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
                                  self.tendon_stiffness, grad, self._tendon_hess, want_hess)
-        d = x[self._pins] - self.rest[self._pins]
-        grad[self._pins] += self.pin_stiffness * d
-        grad -= f_const
-        return Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
+        return Et + fem.pins_and_loads(x, self.rest, self._pins, self.pin_stiffness, f_const, grad)
 
     def _energy(self, x, a, f_const):
         E = fem.elastic_energy(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam)
         if not np.isfinite(E):
             return np.inf
-        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
-                                 self.tendon_stiffness, np.zeros_like(x), self._tendon_hess, False)
-        d = x[self._pins] - self.rest[self._pins]
-        return E + Et + 0.5 * self.pin_stiffness * np.einsum("ij,ij->", d, d) - np.einsum("ij,ij->", f_const, x)
+        return E + self._tendons_pins_loads(x, a, f_const, np.zeros_like(x), False)
 
     def _loads(self, forces):
         if forces is None:
@@ -764,37 +755,48 @@ class Simulator:
 
 class _CurvaturePairs:
     """L-BFGS memory: the inverse Hessian is the factor's inverse, corrected by the
-    (step, gradient change) pairs seen since (Nocedal & Wright, Alg. 7.4)."""
+    (step, gradient change) pairs seen since (Nocedal & Wright, Alg. 7.4). Pairs live
+    in a ring buffer; the two loops are compiled (fem.lbfgs_*_loop)."""
 
-    def __init__(self, size):
+    def __init__(self, size, n=0):
         self.size = size
-        self.pairs = []
+        self.S = np.zeros((size, n))
+        self.Y = np.zeros((size, n))
+        self.rho = np.zeros(size)
+        self.alphas = np.zeros(size)
+        self.order = []                      # ring slots, oldest first
 
     def clear(self):
-        self.pairs = []
+        self.order = []
 
     def push(self, s, y):
+        if not self.size:
+            return
         s, y = s.ravel(), y.ravel()
+        if self.S.shape[1] != s.size:
+            self.S = np.zeros((self.size, s.size))
+            self.Y = np.zeros((self.size, s.size))
+            self.order = []
         sy = float(s @ y)
-        if self.size and sy > 1e-12 * np.linalg.norm(s) * np.linalg.norm(y):
-            self.pairs.append((s, y, 1.0 / sy))
-            del self.pairs[:-self.size]
+        if not sy > 1e-12 * np.sqrt(float(s @ s) * float(y @ y)):
+            return                            # no positive curvature: skip the pair
+        slot = self.order.pop(0) if len(self.order) == self.size else len(self.order)
+        self.S[slot], self.Y[slot], self.rho[slot] = s, y, 1.0 / sy
+        self.order.append(slot)
 
     def apply(self, g, solve):
+        if not self.order:
+            return solve(g)
+        order = np.array(self.order, dtype=np.int64)
         q = g.copy()
-        alphas = []
-        for s, y, rho in reversed(self.pairs):
-            al = rho * float(s @ q)
-            q -= al * y
-            alphas.append(al)
+        fem.lbfgs_first_loop(self.S, self.Y, self.rho, order, q, self.alphas)
         r = solve(q)
-        for (s, y, rho), al in zip(self.pairs, reversed(alphas)):
-            r += s * (al - rho * float(y @ r))
+        fem.lbfgs_second_loop(self.S, self.Y, self.rho, order, r, self.alphas)
         return r
 
 
 def _max_nodal(g) -> float:
-    return float(np.sqrt(np.einsum("ij,ij->i", g, g).max())) if g.size else 0.0
+    return float(fem.max_nodal_norm(g)) if g.size else 0.0
 
 
 def _positive(value, name, unit) -> float:

@@ -306,7 +306,7 @@ def test_tendon_energy_is_the_unilateral_spring(finger):
     np.testing.assert_allclose(sim.tendon_tensions(x, a), [sim.tendon_stiffness * 0.2 * sim.rest_lengths[0], 0])
 
 
-def test_parallel_kernels_match_the_serial_reference(four_finger_sim):
+def test_fast_kernels_match_the_reference_kernel(four_finger_sim):
     sim = four_finger_sim
     x = sim.solve(np.linspace(0, 0.4, 10)).x
     a = np.zeros(10)
