@@ -395,11 +395,11 @@ def _fill_upper_slots(tets, full_slots, out):
 
 
 @njit(cache=True)
-def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
-    """The 78 upper-triangle entries of each element's exact Neo-Hookean Hessian
-    (see :func:`elastic_gradient_hessian` for the block formula) into ``values``
-    (n_tets, 78), in the order of :func:`upper_entry_slots`. Returns False if an
-    element is inverted."""
+def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, upper_slots, data):
+    """Adds the 78 upper-triangle entries of each element's exact Neo-Hookean Hessian
+    (see :func:`elastic_gradient_hessian` for the block formula) into the matrix
+    values ``data`` at ``upper_slots`` (n_tets, 78; see :func:`upper_entry_slots`).
+    Returns False if an element is inverted."""
     F = np.empty((3, 3))
     FinvT = np.empty((3, 3))
     g = np.empty((4, 3))
@@ -420,7 +420,7 @@ def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, values):
                 for i in range(3):
                     k0 = i if a == b else 0
                     for q in range(k0, 3):
-                        values[e, k] = V * _hessian_entry(h, a, b, i, q, gg, lam, c)
+                        data[upper_slots[e, k]] += V * _hessian_entry(h, a, b, i, q, gg, lam, c)
                         k += 1
     return True
 
