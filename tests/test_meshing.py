@@ -65,3 +65,15 @@ def test_quality_of_a_regular_tet():
     q = mesh_quality(X, np.array([[0, 1, 2, 3]]))
     assert q.min_dihedral_deg == pytest.approx(70.5288, abs=1e-3)
     assert q.max_radius_edge == pytest.approx(np.sqrt(6) / 4, rel=1e-9)
+
+
+def test_the_four_finger_builder_reproduces_the_shipped_hand(four_finger):
+    built = hands.build_four_finger()
+    assert built.tendon_names == four_finger.tendon_names
+    assert built.fingertip_names == four_finger.fingertip_names
+    # TetGen is deterministic for the same input and version; allow a little slack
+    # so that another TetGen release still passes if it meshes almost the same
+    assert abs(built.n_nodes - four_finger.n_nodes) <= 0.05 * four_finger.n_nodes
+    assert built.volume == pytest.approx(four_finger.volume, rel=1e-6)
+    np.testing.assert_allclose(np.sort(built.tendon_rest_lengths), np.sort(four_finger.tendon_rest_lengths),
+                               rtol=0.1)
