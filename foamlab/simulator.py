@@ -446,6 +446,8 @@ class Simulator:
             x_start = x0.x
         elif x0 is None:
             x_start = self.rest
+            # a cold start owes nothing to earlier solves (reproducible in any order)
+            self._factor_valid, self._tau = False, 1e-4
         else:
             x_start = x0
         x_start = self._check_x(x_start, "x0")

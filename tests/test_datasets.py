@@ -1,0 +1,114 @@
+"""Simulated datasets: sampling, storage, resuming, Dask, the command line."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from foamlab import datasets
+from foamlab.datasets import Dataset, generate, sample_activations
+
+
+def test_sampling_is_seeded_and_in_range():
+    a = sample_activations(500, 10, low=0.1, high=0.6, seed=3)
+    assert a.shape == (500, 10) and a.min() >= 0.1 and a.max() <= 0.6
+    np.testing.assert_array_equal(a, sample_activations(500, 10, low=0.1, high=0.6, seed=3))
+    assert not np.array_equal(a, sample_activations(500, 10, low=0.1, high=0.6, seed=4))
+    per_tendon = sample_activations(50, 3, low=[0, 0, 0.5], high=[0.2, 1, 0.5], seed=0)
+    assert per_tendon[:, 0].max() <= 0.2 and np.all(per_tendon[:, 2] == 0.5)
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(n=0), "positive integer"), (dict(low=-0.1), "0 <= low"), (dict(high=1.5), "high <= 1"),
+    (dict(low=0.6, high=0.5), "low <= high"), (dict(high=float("nan")), "finite"),
+])
+def test_bad_sampling_ranges(kwargs, word):
+    args = dict(n=5, n_tendons=4, low=0.0, high=1.0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=word):
+        sample_activations(**args)
+
+
+def test_generate_small_dataset_and_roundtrip(tmp_path, four_finger_sim):
+    out = tmp_path / "ds.npz"
+    ds = generate("four_finger", 6, seed=1, high=0.4, out=out, chunk_size=4, progress=False)
+    assert len(ds) == 6 and ds.fingertips.shape == (6, 12) and ds.converged.all()
+    assert not (tmp_path / "ds.npz.parts").exists()          # parts removed once merged
+    back = Dataset.load(out)
+    np.testing.assert_array_equal(back.fingertips, ds.fingertips)
+    assert back.metadata["seed"] == 1 and "simulation" in back.metadata["source"]
+    # each row is the simulator's fingertips for that row's activations
+    res = four_finger_sim.solve(ds.activations[4])
+    np.testing.assert_allclose(ds.fingertips[4], res.fingertips.ravel(), atol=1e-6)
+
+
+def test_interrupted_run_resumes_without_losing_chunks(tmp_path):
+    out = tmp_path / "ds.npz"
+    done = []
+
+    def stop_after_first(k, n_done, n_chunks):
+        done.append(k)
+        if n_done == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        generate("four_finger", 6, seed=2, high=0.3, out=out, chunk_size=3, progress=False,
+                 on_chunk=stop_after_first)
+    parts = sorted((tmp_path / "ds.npz.parts").glob("chunk_*.npz"))
+    assert len(parts) == 1 and not out.exists()
+    resumed = generate("four_finger", 6, seed=2, high=0.3, out=out, chunk_size=3, progress=False)
+    assert resumed.metadata["poses_solved_this_run"] == 3     # only the missing chunk
+    fresh = generate("four_finger", 6, seed=2, high=0.3, chunk_size=3, progress=False)
+    np.testing.assert_allclose(resumed.fingertips, fresh.fingertips, atol=1e-7)  # solver tolerance
+
+
+def test_parts_of_another_run_are_not_mixed_in(tmp_path):
+    out = tmp_path / "ds.npz"
+    parts = tmp_path / "ds.npz.parts"
+    parts.mkdir()
+    (parts / "manifest.json").write_text(json.dumps({"format": "foamlab-dataset-parts", "seed": 99}))
+    with pytest.raises(ValueError, match="different run"):
+        generate("four_finger", 4, seed=0, out=out, chunk_size=2, progress=False)
+
+
+def test_unconverged_poses_are_kept_and_counted():
+    ds = generate("four_finger", 3, seed=0, high=0.5, progress=False,
+                  simulator_options={"max_iter": 1})
+    assert len(ds) == 3 and ds.n_unconverged == 3 == ds.metadata["n_unconverged"]
+    assert np.all(ds.residual > 1e-5)
+
+
+def test_bad_generate_arguments():
+    with pytest.raises(ValueError, match="unknown hand"):
+        generate("five_finger", 2, progress=False)
+    with pytest.raises(ValueError, match=".npz"):
+        generate("four_finger", 2, out="x.csv", progress=False)
+    with pytest.raises(ValueError, match="tendon_stiffness"):
+        generate("four_finger", 2, progress=False, simulator_options={"tendon_stiffness": -1})
+
+
+def test_dask_workers_give_the_same_poses(tmp_path):
+    serial = generate("four_finger", 4, seed=5, high=0.3, chunk_size=2, progress=False)
+    parallel = generate("four_finger", 4, seed=5, high=0.3, chunk_size=2, n_workers=2, progress=False)
+    np.testing.assert_allclose(parallel.fingertips, serial.fingertips, atol=1e-7)  # solver tolerance
+    assert parallel.metadata["workers"] == 2
+
+
+def test_command_line(tmp_path):
+    out = tmp_path / "cli.npz"
+    subprocess.run([sys.executable, "-m", "foamlab.datasets", "--n", "3", "--seed", "0", "--high", "0.2",
+                    "--out", str(out), "--no-progress"], check=True, capture_output=True, timeout=300)
+    ds = Dataset.load(out)
+    assert ds.activations.shape == (3, 10) and ds.converged.all()
+
+
+def test_a_finished_dataset_is_never_overwritten_by_accident(tmp_path):
+    out = tmp_path / "ds.npz"
+    first = generate("four_finger", 2, seed=0, high=0.2, out=out, progress=False)
+    again = generate("four_finger", 2, seed=0, high=0.2, out=out, progress=False)
+    assert "poses_per_second" not in again.metadata or again.metadata == first.metadata
+    with pytest.raises(ValueError, match="other settings"):
+        generate("four_finger", 2, seed=1, high=0.2, out=out, progress=False)
+    replaced = generate("four_finger", 2, seed=1, high=0.2, out=out, progress=False, overwrite=True)
+    assert Dataset.load(out).metadata["seed"] == 1 == replaced.metadata["seed"]
