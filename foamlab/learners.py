@@ -1,0 +1,263 @@
+"""Inverse kinematics learners: fingertip positions -> tendon activations (paper Sec. V-C).
+
+All follow scikit-learn's estimator API: parameters in the constructor,
+``fit(fingertips, activations)`` and ``predict(target_fingertips) -> activations``
+(clipped to the allowed range). Fingertips are flattened, (n_samples, 3 n_fingers),
+in metres.
+
+- :class:`NearestNeighbor`, :class:`Ridge`, :class:`MLP`: the paper's learned methods;
+- :class:`LocalLinear`: an affine fit on the k nearest training poses (beyond the paper);
+- :class:`SimulationRefined`: any learner's guess refined by bounded Levenberg-Marquardt
+  on the simulator itself, using :meth:`foamlab.Simulator.fingertip_jacobian`.
+
+The paper's fourth method, DDPG with hindsight experience replay, is not here yet.
+"""
+from __future__ import annotations
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+
+__all__ = ["NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined"]
+
+
+def _check_xy(X, Y=None):
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 2 or X.shape[1] % 3:
+        raise ValueError(f"fingertips must be (n_samples, 3 n_fingers) in metres, got shape {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("fingertips contain NaN or infinity")
+    if Y is None:
+        return X
+    Y = np.asarray(Y, dtype=float)
+    if Y.ndim != 2 or Y.shape[0] != X.shape[0]:
+        raise ValueError(f"activations must be (n_samples, n_tendons) with {X.shape[0]} rows, "
+                         f"got shape {Y.shape}")
+    if not np.all(np.isfinite(Y)):
+        raise ValueError("activations contain NaN or infinity")
+    return X, Y
+
+
+class _Learner(RegressorMixin, BaseEstimator):
+    low: float
+    high: float
+
+    def _clip(self, Y):
+        return np.clip(Y, self.low, self.high)
+
+    def _check_fitted(self, X):
+        if not hasattr(self, "n_features_in_"):
+            raise ValueError(f"{type(self).__name__} is not fitted yet: call fit(fingertips, activations)")
+        X = _check_xy(X)
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"expected {self.n_features_in_} fingertip coordinates per row, got {X.shape[1]}")
+        return X
+
+
+class NearestNeighbor(_Learner):
+    """The activations of the training pose whose fingertips are nearest (Euclidean).
+
+    Example
+    -------
+    >>> nn = NearestNeighbor().fit([[0, 0, 0.], [1, 0, 0]], [[0.1], [0.9]])
+    >>> nn.predict([[0.8, 0, 0]]).tolist()
+    [[0.9]]
+    """
+
+    def __init__(self, low=0.0, high=1.0):
+        self.low, self.high = low, high
+
+    def fit(self, fingertips, activations):
+        from scipy.spatial import cKDTree
+
+        X, Y = _check_xy(fingertips, activations)
+        self.tree_, self.Y_ = cKDTree(X), Y.copy()
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        X = self._check_fitted(target_fingertips)
+        _, idx = self.tree_.query(X)
+        return self._clip(self.Y_[idx])
+
+
+class Ridge(_Learner):
+    """Linear ridge regression (L2), alpha chosen by cross-validation (RidgeCV).
+
+    Example
+    -------
+    >>> X = np.random.default_rng(0).normal(size=(50, 3)); Y = X @ [[0.1], [0.2], [0.0]] + 0.5
+    >>> bool(np.allclose(Ridge().fit(X, Y).predict(X), Y, atol=1e-3))
+    True
+    """
+
+    def __init__(self, alphas=tuple(np.logspace(-8, 3, 23)), low=0.0, high=1.0):
+        self.alphas, self.low, self.high = alphas, low, high
+
+    def fit(self, fingertips, activations):
+        from sklearn.linear_model import RidgeCV
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+
+        X, Y = _check_xy(fingertips, activations)
+        self.model_ = make_pipeline(StandardScaler(), RidgeCV(alphas=self.alphas)).fit(X, Y)
+        self.alpha_ = float(self.model_[-1].alpha_)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        return self._clip(self.model_.predict(self._check_fitted(target_fingertips)))
+
+
+class MLP(_Learner):
+    """The paper's supervised network: four hidden layers of 30 ReLU units, a tanh
+    output scaled to [low, high], Adam (lr 1e-3, betas 0.9/0.999, eps 1e-8), mean
+    squared error on activations, ``epochs`` passes in mini-batches of ``batch_size``.
+    Inputs are standardised with the training set's mean and spread (torch, CPU).
+    """
+
+    def __init__(self, hidden=(30, 30, 30, 30), epochs=300, batch_size=20, lr=1e-3,
+                 seed=0, low=0.0, high=1.0):
+        self.hidden, self.epochs, self.batch_size, self.lr = hidden, epochs, batch_size, lr
+        self.seed, self.low, self.high = seed, low, high
+
+    def _net(self, n_in, n_out):
+        import torch
+
+        layers, width = [], n_in
+        for h in self.hidden:
+            layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
+            width = h
+        layers += [torch.nn.Linear(width, n_out), torch.nn.Tanh()]
+        return torch.nn.Sequential(*layers)
+
+    def fit(self, fingertips, activations):
+        import torch
+
+        X, Y = _check_xy(fingertips, activations)
+        torch.manual_seed(self.seed)
+        rng = np.random.default_rng(self.seed)
+        self.mean_, self.scale_ = X.mean(axis=0), X.std(axis=0) + 1e-12
+        Xt = torch.tensor((X - self.mean_) / self.scale_, dtype=torch.float32)
+        # the tanh output t in [-1, 1] maps to low + (high - low) (t + 1) / 2
+        Tt = torch.tensor(2 * (Y - self.low) / (self.high - self.low) - 1, dtype=torch.float32)
+        self.net_ = self._net(X.shape[1], Y.shape[1])
+        opt = torch.optim.Adam(self.net_.parameters(), lr=self.lr, betas=(0.9, 0.999), eps=1e-8)
+        loss_fn = torch.nn.MSELoss()
+        self.loss_curve_ = []
+        for _ in range(self.epochs):
+            perm = torch.as_tensor(rng.permutation(len(X)))
+            total = 0.0
+            for s in range(0, len(X), self.batch_size):
+                idx = perm[s:s + self.batch_size]
+                opt.zero_grad()
+                loss = loss_fn(self.net_(Xt[idx]), Tt[idx])
+                loss.backward()
+                opt.step()
+                total += loss.item() * len(idx)
+            self.loss_curve_.append(total / len(X))
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        import torch
+
+        X = self._check_fitted(target_fingertips)
+        with torch.no_grad():
+            t = self.net_(torch.tensor((X - self.mean_) / self.scale_, dtype=torch.float32)).numpy()
+        return self._clip(self.low + (self.high - self.low) * (t.astype(float) + 1) / 2)
+
+
+class LocalLinear(_Learner):
+    """Beyond the paper: an affine map fitted (ridge-regularised least squares) to the
+    ``k`` training poses nearest to each target. Where the forward map is smooth this
+    is first-order accurate in the neighbourhood size, while nearest neighbour is
+    zeroth-order: it interpolates between samples instead of snapping to one.
+    """
+
+    def __init__(self, k=30, ridge=1e-8, low=0.0, high=1.0):
+        self.k, self.ridge, self.low, self.high = k, ridge, low, high
+
+    def fit(self, fingertips, activations):
+        from scipy.spatial import cKDTree
+
+        X, Y = _check_xy(fingertips, activations)
+        if len(X) < 2:
+            raise ValueError("LocalLinear needs at least two training poses")
+        self.tree_, self.X_, self.Y_ = cKDTree(X), X.copy(), Y.copy()
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        X = self._check_fitted(target_fingertips)
+        k = min(self.k, len(self.X_))
+        _, idx = self.tree_.query(X, k=k)
+        idx = idx.reshape(len(X), k)
+        out = np.empty((len(X), self.Y_.shape[1]))
+        for i, (x, nb) in enumerate(zip(X, idx)):
+            D = self.X_[nb] - x                      # centred at the target
+            scale = np.abs(D).max() + 1e-12
+            A = np.hstack([np.ones((k, 1)), D / scale])
+            reg = self.ridge * np.eye(A.shape[1])
+            reg[0, 0] = 0.0
+            coef = np.linalg.solve(A.T @ A + reg * k, A.T @ self.Y_[nb])
+            out[i] = coef[0]                         # the affine fit evaluated at the target
+        return self._clip(out)
+
+
+class SimulationRefined(_Learner):
+    """Beyond the paper: start from ``base``'s guess, then bounded Levenberg-Marquardt
+    on the simulator: minimise |fingertips(a) - target|^2 over a in [low, high] with
+    the implicit-function Jacobian of :meth:`foamlab.Simulator.fingertip_jacobian`.
+
+    ``fit`` fits the base learner; ``predict`` refines each target until the largest
+    fingertip error is below ``tol`` (m) or ``max_iter`` steps. ``last_errors_``
+    holds the final mean fingertip distance per target (m).
+    """
+
+    def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0):
+        self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
+        self.low, self.high = low, high
+
+    def fit(self, fingertips, activations):
+        X, Y = _check_xy(fingertips, activations)
+        self.base_ = (self.base if self.base is not None else NearestNeighbor(self.low, self.high))
+        self.base_.fit(X, Y)
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        X = self._check_fitted(target_fingertips)
+        A = self._clip(self.base_.predict(X))
+        errors = np.zeros(len(X))
+        for i, target in enumerate(X):
+            A[i], errors[i] = self._refine(A[i], target)
+        self.last_errors_ = errors
+        return A
+
+    def _refine(self, a, target):
+        sim = self.simulator
+        n_f = target.size // 3
+        res = sim.solve(a)
+        r = res.fingertips.ravel() - target
+        cost = float(r @ r)
+        lam = 1e-3
+        for _ in range(self.max_iter):
+            if np.abs(r).max() < self.tol:
+                break
+            J = sim.fingertip_jacobian(res)
+            JTJ, g = J.T @ J, J.T @ r
+            improved = False
+            for _ in range(8):
+                step = -np.linalg.solve(JTJ + lam * (np.diag(np.diag(JTJ)) + 1e-12 * np.eye(len(a))), g)
+                a_new = np.clip(a + step, self.low, self.high)   # projected onto the bounds
+                trial = sim.solve(a_new, x0=res)
+                r_new = trial.fingertips.ravel() - target
+                if trial.converged and float(r_new @ r_new) < cost:
+                    a, res, r, cost = a_new, trial, r_new, float(r_new @ r_new)
+                    lam = max(lam / 3, 1e-9)
+                    improved = True
+                    break
+                lam *= 10
+            if not improved:
+                break
+        return a, float(np.linalg.norm(r.reshape(n_f, 3), axis=1).mean())

@@ -1,0 +1,75 @@
+"""IK learners on a small hand (fast to simulate): API, accuracy ordering, refinement."""
+import numpy as np
+import pytest
+
+import foamlab
+from foamlab import learners
+from foamlab.datasets import generate
+
+
+@pytest.fixture(scope="module")
+def finger_data(finger):
+    train = generate(finger, 300, seed=0, high=0.5, progress=False)
+    test = generate(finger, 20, seed=1, high=0.5, progress=False)
+    assert train.converged.all() and test.converged.all()
+    return finger, train, test
+
+
+def _resimulated_error(sim, activations, targets):
+    """Mean fingertip distance (m) after simulating the predicted activations."""
+    return np.mean([np.linalg.norm(sim.solve(a).fingertips.ravel() - t)
+                    for a, t in zip(activations, targets)])
+
+
+@pytest.mark.parametrize("make", [learners.NearestNeighbor, learners.Ridge, learners.LocalLinear,
+                                  lambda: learners.MLP(epochs=5)])
+def test_learners_share_the_estimator_api(finger_data, make):
+    hand, train, test = finger_data
+    model = make()
+    assert model.fit(train.fingertips, train.activations) is model
+    pred = model.predict(test.fingertips)
+    assert pred.shape == test.activations.shape
+    assert pred.min() >= 0.0 and pred.max() <= 1.0            # clipped to the range
+    with pytest.raises(ValueError, match="coordinates"):
+        model.predict(np.hstack([test.fingertips, test.fingertips]))   # two fingertips, not one
+
+
+def test_unfitted_and_bad_input_errors():
+    with pytest.raises(ValueError, match="not fitted"):
+        learners.NearestNeighbor().predict(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="3 n_fingers"):
+        learners.Ridge().fit(np.zeros((4, 4)), np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="rows"):
+        learners.Ridge().fit(np.zeros((4, 3)), np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="NaN"):
+        learners.LocalLinear().fit(np.full((4, 3), np.nan), np.zeros((4, 2)))
+
+
+def test_nearest_neighbour_returns_training_activations(finger_data):
+    _, train, _ = finger_data
+    nn = learners.NearestNeighbor().fit(train.fingertips, train.activations)
+    np.testing.assert_array_equal(nn.predict(train.fingertips[:5]), train.activations[:5])
+
+
+def test_local_linear_beats_nearest_neighbour_and_refinement_beats_both(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    err = {}
+    for name, model in [("nn", learners.NearestNeighbor()), ("ll", learners.LocalLinear(k=12))]:
+        model.fit(train.fingertips, train.activations)
+        err[name] = _resimulated_error(sim, model.predict(test.fingertips), test.fingertips)
+    refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor())
+    refined.fit(train.fingertips, train.activations)
+    pred = refined.predict(test.fingertips)
+    err["refined"] = _resimulated_error(sim, pred, test.fingertips)
+    assert err["ll"] < 0.5 * err["nn"]
+    assert err["refined"] < 1e-4 and err["refined"] < 0.1 * err["ll"]     # below 0.1 mm
+    np.testing.assert_allclose(refined.last_errors_.mean(), err["refined"], rtol=1e-3, atol=1e-8)
+
+
+def test_mlp_training_lowers_its_loss(finger_data):
+    _, train, _ = finger_data
+    mlp = learners.MLP(epochs=8, seed=1).fit(train.fingertips, train.activations)
+    assert mlp.loss_curve_[-1] < mlp.loss_curve_[0]
+    again = learners.MLP(epochs=8, seed=1).fit(train.fingertips, train.activations)
+    np.testing.assert_allclose(again.predict(train.fingertips[:3]), mlp.predict(train.fingertips[:3]))
