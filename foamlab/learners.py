@@ -10,14 +10,15 @@ in metres.
 - :class:`SimulationRefined`: any learner's guess refined by bounded Levenberg-Marquardt
   on the simulator itself, using :meth:`foamlab.Simulator.fingertip_jacobian`.
 
-The paper's fourth method, DDPG with hindsight experience replay, is not here yet.
+- :class:`DDPGHER`: the paper's reinforcement learner, stable-baselines3's DDPG with a
+  hindsight experience replay buffer on :class:`foamlab.rl.FoamHandGoalEnv`.
 """
 from __future__ import annotations
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 
-__all__ = ["NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined"]
+__all__ = ["NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined", "DDPGHER"]
 
 
 def _check_xy(X, Y=None):
@@ -261,3 +262,62 @@ class SimulationRefined(_Learner):
             if not improved:
                 break
         return a, float(np.linalg.norm(r.reshape(n_f, 3), axis=1).mean())
+
+
+class DDPGHER(_Learner):
+    """DDPG with hindsight experience replay (stable-baselines3) on the simulator.
+
+    ``fit(fingertips, activations)`` uses the training fingertips as the pool of goals
+    and interacts with the simulator for ``total_timesteps`` environment steps (each
+    one simulator solve; ``n_simulations_`` counts them, so the method sits on the same
+    sample axis as the supervised learners). ``predict`` rolls the policy out from rest
+    toward each target and returns the final activations.
+
+    Parameters follow the paper's setting where it gives one; the rest are
+    stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
+    activations by up to ``step_size``; ``n_sampled_goal`` relabelled goals per
+    transition with the "future" strategy.
+    """
+
+    def __init__(self, simulator=None, total_timesteps=20000, max_steps=5, step_size=0.25,
+                 n_sampled_goal=4, learning_starts=200, batch_size=256, seed=0, low=0.0, high=1.0):
+        self.simulator, self.total_timesteps, self.max_steps = simulator, total_timesteps, max_steps
+        self.step_size, self.n_sampled_goal, self.learning_starts = step_size, n_sampled_goal, learning_starts
+        self.batch_size, self.seed, self.low, self.high = batch_size, seed, low, high
+
+    def _env(self, goal_pool=None):
+        from .rl import FoamHandGoalEnv
+
+        if self.simulator is None:
+            raise ValueError("DDPGHER learns by acting on a simulator: DDPGHER(simulator=foamlab.Simulator(hand))")
+        return FoamHandGoalEnv(self.simulator, self.max_steps, self.step_size, self.low, self.high,
+                               goal_pool=goal_pool, seed=self.seed)
+
+    def fit(self, fingertips, activations):
+        from stable_baselines3 import DDPG, HerReplayBuffer
+        from stable_baselines3.common.noise import NormalActionNoise
+
+        X, Y = _check_xy(fingertips, activations)
+        self.env_ = self._env(goal_pool=X)
+        n_t = self.env_.action_space.shape[0]
+        self.model_ = DDPG(
+            "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
+            learning_starts=self.learning_starts,
+            action_noise=NormalActionNoise(np.zeros(n_t), 0.2 * np.ones(n_t)),
+            replay_buffer_class=HerReplayBuffer,
+            replay_buffer_kwargs=dict(n_sampled_goal=self.n_sampled_goal, goal_selection_strategy="future"))
+        self.model_.learn(total_timesteps=int(self.total_timesteps))
+        self.n_simulations_ = self.env_.n_simulations
+        self.n_features_in_ = X.shape[1]
+        return self
+
+    def predict(self, target_fingertips):
+        X = self._check_fitted(target_fingertips)
+        out = np.empty((len(X), self.env_.action_space.shape[0]))
+        for i, goal in enumerate(X):
+            obs = self.env_.set_goal(goal)
+            for _ in range(self.max_steps):
+                action, _ = self.model_.predict(obs, deterministic=True)
+                obs, _, _, _, _ = self.env_.step(action)
+            out[i] = self.env_._a
+        return self._clip(out)

@@ -73,3 +73,33 @@ def test_mlp_training_lowers_its_loss(finger_data):
     assert mlp.loss_curve_[-1] < mlp.loss_curve_[0]
     again = learners.MLP(epochs=8, seed=1).fit(train.fingertips, train.activations)
     np.testing.assert_allclose(again.predict(train.fingertips[:3]), mlp.predict(train.fingertips[:3]))
+
+
+def test_goal_environment_follows_the_gymnasium_api(finger):
+    from gymnasium.utils.env_checker import check_env
+
+    from foamlab.rl import FoamHandGoalEnv
+
+    env = FoamHandGoalEnv(foamlab.Simulator(finger), max_steps=3, seed=0)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=1)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    # the reward is minus the mean fingertip distance in cm, and vectorised for HER
+    goals = np.stack([obs["achieved_goal"], obs["achieved_goal"] + [0.01, 0, 0]])
+    np.testing.assert_allclose(env.compute_reward(goals, np.stack([obs["achieved_goal"]] * 2), {}),
+                               [0.0, -1.0], atol=1e-5)
+    calls = env.n_simulations
+    env.step(env.action_space.sample())
+    assert env.n_simulations == calls + 1
+
+
+def test_ddpg_her_trains_and_predicts(finger_data):
+    hand, train, test = finger_data
+    model = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=120, learning_starts=40,
+                             batch_size=32)
+    model.fit(train.fingertips, train.activations)
+    assert model.n_simulations_ >= 120              # simulator calls are its samples
+    pred = model.predict(test.fingertips[:3])
+    assert pred.shape == (3, hand.n_tendons) and pred.min() >= 0 and pred.max() <= 1
+    with pytest.raises(ValueError, match="simulator"):
+        learners.DDPGHER().fit(train.fingertips, train.activations)
