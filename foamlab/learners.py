@@ -235,10 +235,25 @@ class SimulationRefined(_Learner):
         self.last_errors_ = errors
         return A
 
+    def _tighten(self, a, res):
+        """Make slack tendons just taut (at the activation where they start to pull,
+        plus 1e-6): the pose barely changes, but their Jacobian columns, zero while
+        slack, now tell Levenberg-Marquardt what pulling them would do."""
+        sim = self.simulator
+        threshold = 1.0 - res.tendon_lengths / sim.rest_lengths + 1e-6
+        slack = (res.tendon_tensions <= 0) & (threshold <= self.high) & (threshold > a)
+        if not slack.any():
+            return a, res
+        a = a.copy()
+        a[slack] = threshold[slack]
+        tightened = sim.solve(a, x0=res)
+        return (a, tightened) if tightened.converged else (a, res)
+
     def _refine(self, a, target):
         sim = self.simulator
         n_f = target.size // 3
         res = sim.solve(a)
+        a, res = self._tighten(a, res)
         r = res.fingertips.ravel() - target
         cost = float(r @ r)
         lam = 1e-3
@@ -254,7 +269,9 @@ class SimulationRefined(_Learner):
                 trial = sim.solve(a_new, x0=res)
                 r_new = trial.fingertips.ravel() - target
                 if trial.converged and float(r_new @ r_new) < cost:
-                    a, res, r, cost = a_new, trial, r_new, float(r_new @ r_new)
+                    a, res = self._tighten(a_new, trial)
+                    r = res.fingertips.ravel() - target
+                    cost = float(r @ r)
                     lam = max(lam / 3, 1e-9)
                     improved = True
                     break
