@@ -6,7 +6,9 @@ pose with :class:`foamlab.Simulator`, and stores activations, fingertips, the
 converged flag, iterations and residual of every pose, with metadata. It
 
 - runs in-process, on a local Dask cluster (``n_workers`` > 1), or on any Dask
-  scheduler address, with the same results (the samples depend only on the seed);
+  scheduler address: the samples depend only on the seed, and the solved fingertips
+  agree to the solver's tolerance (~0.1 um) however the work is split, since warm
+  starts come from whichever equilibria a worker has already solved;
 - writes finished chunks to ``OUT.parts/`` as it goes, so an interrupted run resumes
   where it stopped and loses nothing;
 - never skips a pose silently: unconverged poses are kept, flagged and counted.
@@ -170,29 +172,73 @@ def _chain_order(activations):
     return np.array(order)
 
 
-def solve_poses(hand_spec, options, activations, warm_radius=1.0):
+class _Reservoir:
+    """Equilibria this worker has solved (at most ``size``, kept by random
+    replacement): the warm start for a new pose is the nearest of them in activation
+    space. The more a worker has solved, the closer that neighbour is."""
+
+    def __init__(self, size, seed=0):
+        self.size, self.rng = size, np.random.default_rng(seed)
+        self.states, self.keys, self._tree = [], np.zeros((0, 0)), None
+
+    def nearest(self, a):
+        if not self.states:
+            return None, np.inf
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.keys)
+        d, k = self._tree.query(a)
+        return self.states[k], d
+
+    def add(self, res):
+        if not res.converged or not self.size:
+            return
+        if len(self.states) < self.size:
+            self.states.append(res)
+            self.keys = np.vstack([self.keys.reshape(-1, res.activations.size), res.activations])
+        else:
+            k = int(self.rng.integers(self.size))
+            self.states[k] = res
+            self.keys[k] = res.activations
+        self._tree = None
+
+
+_RESERVOIRS: dict = {}
+
+
+def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size=2000):
     """Solve a batch of poses (in a worker). Returns a dict of arrays in input order.
 
-    Poses are visited in nearest-neighbour order; each starts from the previous
-    equilibrium when that is within ``warm_radius`` (Euclidean, in activation
-    space) and converged, else from rest.
+    Poses are visited in nearest-neighbour order. Each starts from the nearest
+    equilibrium this worker has already solved (the previous pose, or one from an
+    earlier chunk, up to ``reservoir_size`` kept), with load continuation from that
+    neighbour's activations if needed; from rest when none is within ``warm_radius``
+    (Euclidean, in activation space). A failed warm start is retried from rest.
     """
     sim = _simulator(hand_spec, options)
+    key = (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
+           json.dumps(options, sort_keys=True))
+    reservoir = _RESERVOIRS.setdefault(key, _Reservoir(reservoir_size))
     n = len(activations)
     tips = np.zeros((n, 3 * sim.hand.n_fingers))
     converged = np.zeros(n, bool)
     iterations = np.zeros(n, np.int32)
     residual = np.zeros(n)
-    prev, prev_a = None, None
+    prev = None
     for i in _chain_order(activations):
         a = activations[i]
-        warm = prev is not None and prev.converged and np.linalg.norm(a - prev_a) <= warm_radius
-        res = sim.solve(a, x0=prev if warm else None)
+        start, dist = reservoir.nearest(a)
+        if prev is not None and prev.converged and np.linalg.norm(a - prev.activations) <= dist:
+            start, dist = prev, np.linalg.norm(a - prev.activations)
+        warm = start is not None and dist <= warm_radius
+        res = sim.solve(a, x0=start if warm else None)
         if not res.converged and warm:                 # a cold start may still work
             res = sim.solve(a)
         tips[i], converged[i] = res.fingertips.ravel(), res.converged
         iterations[i], residual[i] = res.iterations, res.residual
-        prev, prev_a = res, a
+        reservoir.add(res)
+        prev = res
     return {"fingertips": tips, "converged": converged, "iterations": iterations, "residual": residual}
 
 
