@@ -84,17 +84,24 @@ class HandScene:
         (for :meth:`static_html`), which is what tests and headless runs use.
     prefix : scene-tree path under which everything is drawn.
     max_tension : tension (N) that maps to full red; None scales to the largest.
+    offset : (3,) translation in m applied to everything drawn, to show several hands
+        side by side in one viewer (each with its own ``prefix``).
+    record : share another scene's recording (``other.record``) so that one static
+        snapshot holds all the hands.
     """
 
     def __init__(self, hand: Hand, vis=None, *, prefix: str = "foamlab", color: int = FOAM_COLOR,
                  opacity: float = 1.0, max_tension: float | None = None, tip_radius: float = 0.003,
-                 camera=(0.15, -0.18, 0.15)):
+                 camera=(0.15, -0.18, 0.15), offset=(0.0, 0.0, 0.0), record=None):
         if not isinstance(hand, Hand):
             raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.hand = hand
         self.vis = vis
         self.prefix = "/" + prefix.strip("/")
         self.max_tension = max_tension
+        self.offset = np.asarray(offset, dtype=float)
+        if self.offset.shape != (3,) or not np.all(np.isfinite(self.offset)):
+            raise ValueError(f"offset must be three finite numbers in m, got {offset!r}")
         self._surface_nodes = np.unique(hand.faces)
         remap = np.full(hand.n_nodes, -1)
         remap[self._surface_nodes] = np.arange(self._surface_nodes.size)
@@ -103,10 +110,15 @@ class HandScene:
         self._material = g.MeshLambertMaterial(color=color, opacity=opacity, transparent=opacity < 1)
         self._tip_material = g.MeshLambertMaterial(color=TIP_COLOR)
         self._tip_radius = tip_radius
-        self._scene: dict[str, dict] = {}
+        self._scene: dict[str, dict] = {} if record is None else record
         self.update_seconds: list[float] = []
         self._set_camera(camera)
         self.draw()
+
+    @property
+    def record(self) -> dict:
+        """The recorded scene tree (share it with ``HandScene(..., record=...)``)."""
+        return self._scene
 
     # ----------------------------------------------------------- low level
     def _send(self, data):
@@ -154,6 +166,7 @@ class HandScene:
             raise ValueError(f"positions must be ({self.hand.n_nodes}, 3), got {x.shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError("positions contain NaN or infinity")
+        x = x + self.offset
         if tensions is None:
             tensions = np.zeros(self.hand.n_tendons)
         tensions = np.asarray(tensions, float)
@@ -175,6 +188,16 @@ class HandScene:
         self.update_seconds.append(time.perf_counter() - t0)
 
     # ------------------------------------------------------------ output
+    def show_points(self, name, points, color=0x2CA02C, radius=0.0025):
+        """Markers (e.g. target fingertips) at ``points`` (k, 3) m, under prefix/name."""
+        points = np.asarray(points, float).reshape(-1, 3) + self.offset
+        material = g.MeshLambertMaterial(color=color)
+        for k, p in enumerate(points):
+            path = f"{self.prefix}/{name}/{k}"
+            if self._scene.get(path, {}).get("object") is None:
+                self._set_object(path, g.Mesh(g.Sphere(radius), material))
+            self._set_transform(path, tf.translation_matrix(p))
+
     def static_html(self) -> str:
         """A self-contained HTML page (meshcat's viewer inlined) of the current scene."""
         from meshcat.servers.zmqserver import VIEWER_ROOT, create_command

@@ -89,3 +89,16 @@ def test_live_visualizer_starts_and_stops(four_finger, flexed):
     finally:
         close_visualizer(vis)
     assert vis.window.server_proc.poll() is not None
+
+
+def test_side_by_side_scenes_share_one_snapshot(four_finger, flexed):
+    record = {}
+    left = HandScene(four_finger, prefix="a", offset=(-0.1, 0, 0), record=record)
+    right = HandScene(four_finger, prefix="b", offset=(0.1, 0, 0), record=record)
+    left.update(flexed)
+    right.update(flexed)
+    right.show_points("target", four_finger.rest_fingertips())
+    assert {"/a/foam", "/b/foam", "/b/target/0"} <= set(record)
+    assert left.static_html() == right.static_html()          # one page with both hands
+    with pytest.raises(ValueError, match="offset"):
+        HandScene(four_finger, offset=(0, 0))
