@@ -7,10 +7,22 @@ Soft Foam Robot Hands" (Humanoids 2018).
 >>> hand = foamlab.hands.four_finger()
 >>> sim = foamlab.Simulator(hand)
 """
+import importlib
+
 from .material import Material
 from .hand import Hand
 from .simulator import Simulator, SolveResult, SolverError
 from . import hands, meshing, viz
 
-__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing", "viz"]
+__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing", "viz",
+           "datasets", "learners", "ik", "rl"]
 __version__ = "0.1.0"
+
+# heavier chapters (scikit-learn, torch, Dask, stable-baselines3) load on first use
+_LAZY = {"datasets", "learners", "ik", "rl", "bench"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'foamlab' has no attribute {name!r}")

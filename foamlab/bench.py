@@ -178,7 +178,8 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(prog="python -m foamlab.bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--solves", type=int, default=20, help="solves from rest")
     parser.add_argument("--steps", type=int, default=100, help="slider steps")
     parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")

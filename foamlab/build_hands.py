@@ -10,7 +10,8 @@ from .hands import DATA_DIR, build_four_finger
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Build the four-finger hand mesh and save it.")
+    parser = argparse.ArgumentParser(prog="python -m foamlab.build_hands",
+                                     description="Build the four-finger hand mesh and save it.")
     parser.add_argument("--out", default=str(DATA_DIR / "four_finger.json"))
     parser.add_argument("--max-volume", type=float, default=2e-7, help="largest tet volume, m^3")
     parser.add_argument("--edge-length", type=float, default=0.03, help="surface edge length, m")

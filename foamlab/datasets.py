@@ -444,7 +444,8 @@ def _assemble(A, chunks, results, manifest, seconds, solved, n_workers, schedule
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Simulate random poses of a foam hand.")
+    parser = argparse.ArgumentParser(prog="python -m foamlab.datasets",
+                                     description="Simulate random poses of a foam hand.")
     parser.add_argument("--hand", default="four_finger", help="a hand from foamlab.hands")
     parser.add_argument("--n", type=int, required=True, help="number of poses")
     parser.add_argument("--seed", type=int, default=0)
@@ -462,9 +463,13 @@ def main(argv=None):
     # functions by reference, so call them through the imported module
     from foamlab import datasets
 
-    ds = datasets.generate(args.hand, args.n, seed=args.seed, low=args.low, high=args.high, out=args.out,
-                  chunk_size=args.chunk_size, n_workers=args.workers, scheduler=args.scheduler,
-                  progress=not args.no_progress, overwrite=args.overwrite)
+    try:
+        ds = datasets.generate(args.hand, args.n, seed=args.seed, low=args.low, high=args.high,
+                               out=args.out, chunk_size=args.chunk_size, n_workers=args.workers,
+                               scheduler=args.scheduler, progress=not args.no_progress,
+                               overwrite=args.overwrite)
+    except (ValueError, FileNotFoundError) as err:
+        parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(ds.summary())
     print(f"wrote {args.out}")
     return ds

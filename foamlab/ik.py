@@ -175,7 +175,8 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description="Inverse kinematics: compare learners by re-simulation.")
+    parser = argparse.ArgumentParser(prog="python -m foamlab.ik",
+                                     description="Inverse kinematics: compare learners by re-simulation.")
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("compare", help="learning curves of several methods (Fig. 9)")
     c.add_argument("--train", required=True, help="training dataset (.npz from foamlab.datasets)")
@@ -189,8 +190,12 @@ def main(argv=None):
     args = parser.parse_args(argv)
     from foamlab import ik        # by module, not __main__, so names pickle and print right
 
-    rows = ik.compare(args.train, args.test, args.out, args.methods.split(","),
-                      [int(s) for s in args.sizes.split(",")], args.seeds, args.targets)
+    try:
+        sizes = [int(s) for s in args.sizes.split(",")]
+        rows = ik.compare(args.train, args.test, args.out, args.methods.split(","), sizes,
+                          args.seeds, args.targets)
+    except (ValueError, FileNotFoundError) as err:
+        parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")
 
 

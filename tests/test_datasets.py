@@ -112,3 +112,9 @@ def test_a_finished_dataset_is_never_overwritten_by_accident(tmp_path):
         generate("four_finger", 2, seed=1, high=0.2, out=out, progress=False)
     replaced = generate("four_finger", 2, seed=1, high=0.2, out=out, progress=False, overwrite=True)
     assert Dataset.load(out).metadata["seed"] == 1 == replaced.metadata["seed"]
+
+
+def test_command_line_errors_are_short_and_clear(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "foamlab.datasets", "--n", "3", "--out", str(tmp_path / "x.csv")],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2 and "must be an .npz path" in run.stderr and "Traceback" not in run.stderr
