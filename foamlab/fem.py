@@ -368,38 +368,12 @@ def element_forces(x, tets, Dm_inv, vol, mu, lam, grad):
     return total
 
 
-def upper_entry_slots(tets, full_slots):
-    """For each tet, the slots of the 78 entries of its Hessian that lie in the
-    stored upper triangle, in the order :func:`element_hessians_upper` writes them."""
-    n = tets.shape[0]
-    out = np.empty((n, 78), dtype=np.int64)
-    _fill_upper_slots(tets, full_slots, out)
-    return out
-
-
 @njit(cache=True)
-def _fill_upper_slots(tets, full_slots, out):
-    # the same (a, b, i, q) order as element_hessians_upper writes its values in
-    for e in range(tets.shape[0]):
-        tet = tets[e]
-        k = 0
-        for a in range(4):
-            for b in range(4):
-                if tet[a] > tet[b]:
-                    continue
-                for i in range(3):
-                    k0 = i if a == b else 0
-                    for q in range(k0, 3):
-                        out[e, k] = full_slots[144 * e + 12 * (3 * a + i) + 3 * b + q]
-                        k += 1
-
-
-@njit(cache=True)
-def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, upper_slots, data):
-    """Adds the 78 upper-triangle entries of each element's exact Neo-Hookean Hessian
-    (see :func:`elastic_gradient_hessian` for the block formula) into the matrix
-    values ``data`` at ``upper_slots`` (n_tets, 78; see :func:`upper_entry_slots`).
-    Returns False if an element is inverted."""
+def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, slots, data):
+    """Adds the 78 entries of each element's exact Neo-Hookean Hessian that land in
+    the stored upper triangle (see :func:`elastic_gradient_hessian` for the block
+    formula and the ``slots`` layout) into the matrix values ``data``: only those
+    entries are computed. Returns False if an element is inverted."""
     F = np.empty((3, 3))
     FinvT = np.empty((3, 3))
     g = np.empty((4, 3))
@@ -411,17 +385,16 @@ def element_hessians_upper(x, tets, Dm_inv, vol, mu, lam, upper_slots, data):
             return False
         c = mu - lam * np.log(J)
         V = vol[e]
-        k = 0
+        base = 144 * e
         for a in range(4):
             for b in range(4):
                 if tet[a] > tet[b]:
-                    continue
+                    continue            # block (a, b) is in the lower triangle
                 gg = mu * (g[a, 0] * g[b, 0] + g[a, 1] * g[b, 1] + g[a, 2] * g[b, 2])
                 for i in range(3):
-                    k0 = i if a == b else 0
-                    for q in range(k0, 3):
-                        data[upper_slots[e, k]] += V * _hessian_entry(h, a, b, i, q, gg, lam, c)
-                        k += 1
+                    for q in range(i if a == b else 0, 3):
+                        slot = slots[base + 12 * (3 * a + i) + 3 * b + q]
+                        data[slot] += V * _hessian_entry(h, a, b, i, q, gg, lam, c)
     return True
 
 @njit(cache=True)

@@ -293,7 +293,6 @@ class Simulator:
         pin_dof = (3 * self._pins[:, None] + np.arange(3)).ravel()
         self._base_data[self._pattern.diag_slots[pin_dof]] = self.pin_stiffness
         self._tendon_hess = np.zeros(sum((3 * len(p)) ** 2 for p in paths))
-        self._upper_slots = fem.upper_entry_slots(self._tets, self._elem_slots)
         self._data = np.zeros(self._pattern.nnz)
         # Two factors with the same symbolic analysis: a refactorisation goes into the
         # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
@@ -323,7 +322,7 @@ class Simulator:
         tendon_terms with want_hess=True has just run at x)."""
         self._data[:] = self._base_data
         fem.element_hessians_upper(x, self._tets, self._Dm_inv, self._vol, self._mu,
-                                   self._lam, self._upper_slots, self._data)
+                                   self._lam, self._elem_slots, self._data)
         fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
 
     def _evaluate_projected(self, x, a, f_const):
