@@ -25,17 +25,21 @@ import numpy as np
 from . import learners as L
 from .datasets import Dataset, _chain_order
 
-__all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "METHODS", "main"]
+__all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare",
+           "summary_table", "plot_learning_curves", "METHODS", "PAPER_METHODS", "main"]
 
-#: name -> (factory(simulator, seed), stochastic?)
+#: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
+#: is its budget of simulator calls, so it sits on the same axis as the others.
 METHODS = {
-    "nn": (lambda sim, seed: L.NearestNeighbor(), False),
-    "ridge": (lambda sim, seed: L.Ridge(), False),
-    "mlp": (lambda sim, seed: L.MLP(seed=seed), True),
-    "ddpg_her": (lambda sim, seed: L.DDPGHER(sim, seed=seed), True),
-    "local_linear": (lambda sim, seed: L.LocalLinear(), False),
-    "refined": (lambda sim, seed: L.SimulationRefined(sim, base=L.LocalLinear()), False),
+    "nn": (lambda sim, seed, size: L.NearestNeighbor(), False),
+    "ridge": (lambda sim, seed, size: L.Ridge(), False),
+    "mlp": (lambda sim, seed, size: L.MLP(seed=seed), True),
+    "ddpg_her": (lambda sim, seed, size: L.DDPGHER(sim, total_timesteps=size, seed=seed), True),
+    "local_linear": (lambda sim, seed, size: L.LocalLinear(), False),
+    "refined": (lambda sim, seed, size: L.SimulationRefined(sim, base=L.LocalLinear()), False),
 }
+#: the four methods of the paper's Fig. 9; the others go beyond it
+PAPER_METHODS = ("nn", "ridge", "mlp", "ddpg_her")
 
 
 def resimulated_errors(simulator, activations, targets):
@@ -86,67 +90,264 @@ def smoothness(learner, targets, n_paths=10, n_points=25, seed=0):
     return float(np.median(worst))
 
 
-def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridge"),
-                   sizes=(100, 300, 1000), seeds=(0, 1, 2), progress=print):
-    """Rows of :func:`evaluate` results for each method, training size and (for the
-    stochastic methods) seed. Training sets are the first ``size`` converged poses
-    of ``train``, so each is contained in the next (as in the paper)."""
+def _row_key(row):
+    return (row["method"], int(row["size"]), int(row["seed"]))
+
+
+def _training_rows(train: Dataset, size: int) -> np.ndarray:
     ok = np.nonzero(train.converged)[0]
-    rows = []
+    if size > len(ok):
+        raise ValueError(f"training size {size} exceeds the {len(ok)} converged poses available")
+    return ok[:size]
+
+
+def _runs(methods, sizes, seeds, sizes_for=None):
+    """(method, size, seed) in the order they run; stochastic methods get every seed."""
     for name in methods:
         if name not in METHODS:
             raise ValueError(f"unknown method {name!r}; choose from {sorted(METHODS)}")
-        make, stochastic = METHODS[name]
-        for size in sizes:
-            if size > len(ok):
-                raise ValueError(f"training size {size} exceeds the {len(ok)} converged poses available")
-            idx = ok[:size]
+        _, stochastic = METHODS[name]
+        for size in (sizes_for or {}).get(name, sizes):
             for seed in (seeds if stochastic else seeds[:1]):
-                model = make(simulator, seed)
-                t0 = time.perf_counter()
-                model.fit(train.fingertips[idx], train.activations[idx])
-                fit_s = time.perf_counter() - t0
-                row = evaluate(model, simulator, test_targets, name)
-                row.update(size=int(size), seed=int(seed), fit_s=fit_s)
-                if hasattr(model, "n_simulations_"):
-                    row["samples"] = int(model.n_simulations_)
-                rows.append(row)
-                if progress:
-                    progress(f"{name:13s} n={size:6d} seed={seed}: mean {row['mean_mm']:.2f} mm, "
-                             f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
+                yield name, int(size), int(seed)
+
+
+def _model_path(models, name, size, seed):
+    return None if models is None else Path(models) / f"{name}_n{size}_seed{seed}.pkl"
+
+
+def _store(path, model, fit_s):
+    import pickle
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump((model, fit_s), f)
+    tmp.replace(path)
+
+
+def _prefit_mlps(size, seeds, train, models):
+    """Fit the MLP seeds missing from the store in one joint run (learners.fit_mlps)
+    and store them; the joint time is split evenly over the seeds."""
+    missing = [s for s in seeds if not _model_path(models, "mlp", size, s).exists()]
+    if not missing:
+        return
+    idx = _training_rows(train, size)
+    t0 = time.perf_counter()
+    fitted = L.fit_mlps(train.fingertips[idx], train.activations[idx], missing)
+    fit_s = (time.perf_counter() - t0) / len(missing)
+    for s, model in zip(missing, fitted):
+        _store(_model_path(models, "mlp", size, s), model, fit_s)
+
+
+def _fit(name, size, seed, train, simulator, models=None):
+    """Fit one learner, or load it from the model store (fitted models are saved
+    there, so an interrupted comparison never fits the same model twice)."""
+    import pickle
+
+    path = _model_path(models, name, size, seed)
+    if path is not None and path.exists():
+        with open(path, "rb") as f:
+            model, fit_s = pickle.load(f)
+        if hasattr(model, "simulator"):
+            model.simulator = simulator
+        return model, fit_s
+    make, _ = METHODS[name]
+    idx = _training_rows(train, size)
+    model = make(simulator, seed, size)
+    t0 = time.perf_counter()
+    model.fit(train.fingertips[idx], train.activations[idx])
+    fit_s = time.perf_counter() - t0
+    if path is not None and name in PICKLABLE:
+        _store(path, model, fit_s)
+    return model, fit_s
+
+
+def _digest(ds: Dataset) -> str:
+    import hashlib
+
+    h = hashlib.sha1(np.ascontiguousarray(ds.activations).tobytes())
+    h.update(np.ascontiguousarray(ds.fingertips).tobytes())
+    return h.hexdigest()
+
+
+def open_model_store(models, train: Dataset) -> Path:
+    """Create or check a model store: it belongs to one training set (by content),
+    so models fitted on other data are never mixed in."""
+    path = Path(models)
+    path.mkdir(parents=True, exist_ok=True)
+    stamp, digest = path / "store.json", _digest(train)
+    if stamp.exists():
+        if json.loads(stamp.read_text()).get("train_digest") != digest:
+            raise ValueError(f"the model store {path} holds models fitted on another training set; "
+                             f"choose another --models folder")
+    else:
+        stamp.write_text(json.dumps({"train_digest": digest}))
+    return path
+
+
+#: learners that hold no simulator and can be stored in the model store
+PICKLABLE = ("nn", "ridge", "mlp", "local_linear")
+
+
+def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridge"),
+                   sizes=(100, 300, 1000), seeds=(0, 1, 2), progress=print, done=(),
+                   on_row=None, models=None, sizes_for=None):
+    """Rows of :func:`evaluate` results for each method, training size and (for the
+    stochastic methods) seed. Training sets are the first ``size`` converged poses
+    of ``train``, so each is contained in the next (as in the paper).
+
+    ``done`` holds rows already computed (they are kept, not recomputed);
+    ``on_row(rows)`` is called after each new row (to save it at once); ``models``
+    is a folder where fitted models are stored and reused; ``sizes_for`` maps a
+    method to its own sizes (e.g. fewer for DDPG + HER, whose samples are solves).
+
+    Example
+    -------
+    >>> import foamlab
+    >>> from foamlab.datasets import generate
+    >>> hand = foamlab.hands.four_finger()
+    >>> train = generate(hand, 30, seed=0, high=0.3, progress=False)
+    >>> test = generate(hand, 3, seed=1, high=0.3, progress=False)
+    >>> rows = learning_curve(train, test.fingertips, foamlab.Simulator(hand), ["nn"],
+    ...                       sizes=(10, 30), progress=None)
+    >>> [r["size"] for r in rows]
+    [10, 30]
+    """
+    rows = list(done)
+    have = {_row_key(r) for r in rows}
+    runs = list(_runs(methods, sizes, seeds, sizes_for))
+    for name, size, _ in runs:
+        _training_rows(train, size)                      # check every size up front
+    for name, size, seed in runs:
+        if (name, size, seed) in have:
+            continue
+        if name == "mlp" and models is not None:
+            _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
+        model, fit_s = _fit(name, size, seed, train, simulator, models)
+        row = evaluate(model, simulator, test_targets, name)
+        row.update(size=size, seed=seed, fit_s=fit_s)
+        if hasattr(model, "n_simulations_"):
+            row["samples"] = int(model.n_simulations_)
+        rows.append(row)
+        if on_row is not None:
+            on_row(rows)
+        if progress:
+            progress(f"{name:13s} n={size:6d} seed={seed}: mean {row['mean_mm']:.2f} mm, "
+                     f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
     return rows
 
 
-def plot_learning_curves(rows, path):
-    """The Fig. 9 style plot: mean error (cm) vs training size, bands over seeds."""
+def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=print):
+    """Fit and store the storable learners (no evaluation) for every size and seed,
+    ``jobs`` at a time in separate processes: the slow part of a large comparison
+    (the MLP's 300 epochs) spread over the cores. :func:`compare` then reuses them."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    models = open_model_store(models, train)
+    runs = [r for r in _runs(methods, sizes, seeds) if r[0] in PICKLABLE]
+    for name, size, _ in runs:
+        _training_rows(train, size)
+    todo = [r for r in runs if not _model_path(models, *r).exists()]
+    # one task per MLP size (its seeds train jointly), one per other model
+    tasks = {}
+    for name, size, seed in todo:
+        tasks.setdefault((name, size) if name == "mlp" else (name, size, seed), []).append(seed)
+    order = sorted(tasks, key=lambda t: -t[1])           # largest first: best packing
+    if jobs <= 1:
+        for t in order:
+            progress and progress(f"fitted {_fit_stored(train, t, tasks[t], models)}")
+        return len(todo)
+    with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
+        futures = [pool.submit(_fit_stored, train, t, tasks[t], models) for t in order]
+        for fut in futures:
+            done = fut.result()
+            progress and progress(f"fitted {done}")
+    return len(todo)
+
+
+def _one_thread():
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _fit_stored(train, task, seeds, models):
+    if task[0] == "mlp":
+        _prefit_mlps(task[1], seeds, train, models)
+    else:
+        _fit(*task, train, None, models)
+    return task, seeds
+
+
+def plot_learning_curves(rows, path, title=None):
+    """The Fig. 9 style plot: mean re-simulated error (cm) vs training size, left
+    the paper's four methods, right all of them; bands span the seeds (min to max)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name in dict.fromkeys(r["method"] for r in rows):
-        sizes = sorted({r["size"] for r in rows if r["method"] == name})
-        vals = [[r["mean_cm"] for r in rows if r["method"] == name and r["size"] == s] for s in sizes]
-        mean = np.array([np.mean(v) for v in vals])
-        ax.plot(sizes, mean, "o-", label=name)
-        if any(len(v) > 1 for v in vals):
-            lo = [np.min(v) for v in vals]
-            hi = [np.max(v) for v in vals]
-            ax.fill_between(sizes, lo, hi, alpha=0.2)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("training samples (simulator calls for DDPG + HER)")
-    ax.set_ylabel("mean fingertip error after re-simulation (cm)")
-    ax.legend()
-    ax.grid(True, which="both", alpha=0.3)
+    names = list(dict.fromkeys(r["method"] for r in rows))
+    panels = [("the paper's methods", [n for n in names if n in PAPER_METHODS]),
+              ("and beyond it", names)]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    colors = {n: f"C{i}" for i, n in enumerate(names)}
+    for ax, (label, shown) in zip(axes, panels):
+        for name in shown:
+            sizes = sorted({r["size"] for r in rows if r["method"] == name})
+            vals = [[r["mean_cm"] for r in rows if r["method"] == name and r["size"] == s]
+                    for s in sizes]
+            ax.plot(sizes, [np.mean(v) for v in vals], "o-", color=colors[name], label=name)
+            if any(len(v) > 1 for v in vals):
+                ax.fill_between(sizes, [min(v) for v in vals], [max(v) for v in vals],
+                                color=colors[name], alpha=0.2)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_title(label)
+        ax.set_xlabel("training samples (simulator calls for DDPG + HER)")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+    axes[0].set_ylabel("mean fingertip error after re-simulation (cm)")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
 
 
-def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets=None, hand="four_finger"):
+def write_results(rows, out_dir, metadata):
+    """results.json (rows and metadata), results.csv and fig9.png in ``out_dir``;
+    each file is written to a temporary name first, so a crash never leaves a
+    half-written table."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "results.json.tmp"
+    tmp.write_text(json.dumps({"metadata": metadata, "rows": rows}, indent=1))
+    tmp.replace(out / "results.json")
+    tmp = out / "results.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}))
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(out / "results.csv")
+    plot_learning_curves(rows, out / "fig9.png",
+                         f"{metadata['n_targets']} held-out targets (simulated poses)")
+
+
+def _targets(test: Dataset, n_targets=None):
+    targets = test.fingertips[test.converged]
+    return targets[:n_targets] if n_targets else targets
+
+
+def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets=None,
+            hand="four_finger", models=None, sizes_for=None, progress=print):
+    """Learning curves by re-simulation, written to ``out_dir`` after every row.
+
+    Rerun with the same arguments to resume: rows in ``out_dir/results.json`` are
+    kept and fitted models in ``models`` (default ``out_dir/models``) reused.
+    """
     from .datasets import _hand_from_spec
     from .simulator import Simulator
 
@@ -156,22 +357,44 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
                          f"({train.metadata.get('hand')} vs {test.metadata.get('hand')})")
     if train.metadata.get("seed") == test.metadata.get("seed"):
         raise ValueError("the test set must come from a different seed than the training set")
-    targets = test.fingertips[test.converged]
-    if n_targets:
-        targets = targets[:n_targets]
-    sim = Simulator(_hand_from_spec(train.metadata.get("hand", hand)))
-    rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(n_seeds)))
+    targets = _targets(test, n_targets)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     meta = {"train": str(train_path), "test": str(test_path), "n_targets": int(len(targets)),
+            "train_digest": _digest(train), "test_digest": _digest(test),
+            "train_seed": train.metadata.get("seed"), "test_seed": test.metadata.get("seed"),
+            "activation_range": [train.metadata.get("low"), train.metadata.get("high")],
             "source": "simulated poses (foamlab.datasets); errors from re-simulating predictions"}
-    (out / "results.json").write_text(json.dumps({"metadata": meta, "rows": rows}, indent=1))
-    with open(out / "results.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}))
-        w.writeheader()
-        w.writerows(rows)
-    plot_learning_curves(rows, out / "fig9.png")
+    done = []
+    if (out / "results.json").exists():
+        old = json.loads((out / "results.json").read_text())
+        if old["metadata"] != meta:
+            raise ValueError(f"{out} holds the results of another comparison; choose another "
+                             f"--out (or delete it) to start afresh")
+        done = old["rows"]
+    sim = Simulator(_hand_from_spec(train.metadata.get("hand", hand)))
+    models = open_model_store(out / "models" if models is None else models, train)
+    rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(n_seeds)),
+                          progress=progress, done=done,
+                          on_row=lambda rows: write_results(rows, out, meta),
+                          models=models, sizes_for=sizes_for)
+    write_results(rows, out, meta)
     return rows
+
+
+def summary_table(rows, sizes=None):
+    """Mean over seeds per method and size: {method: {size: {stat: value}}}."""
+    table = {}
+    for r in rows:
+        if sizes is not None and r["size"] not in sizes:
+            continue
+        table.setdefault(r["method"], {}).setdefault(r["size"], []).append(r)
+    return {m: {n: {k: float(np.mean([r[k] for r in rs]))
+                    for k in ("mean_mm", "median_mm", "p95_mm", "query_ms")} | {"seeds": len(rs)}
+                for n, rs in sorted(by.items())} for m, by in table.items()}
+
+
+def _ints(text):
+    return [int(s) for s in text.split(",") if s]
 
 
 def main(argv=None):
@@ -179,21 +402,34 @@ def main(argv=None):
                                      description="Inverse kinematics: compare learners by re-simulation.")
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("compare", help="learning curves of several methods (Fig. 9)")
-    c.add_argument("--train", required=True, help="training dataset (.npz from foamlab.datasets)")
+    f = sub.add_parser("fit", help="only fit and store models (in parallel) for a later compare")
+    for p in (c, f):
+        p.add_argument("--train", required=True, help="training dataset (.npz from foamlab.datasets)")
+        p.add_argument("--methods", default="nn,ridge,mlp,local_linear,refined",
+                       help=f"comma-separated, from {','.join(METHODS)}")
+        p.add_argument("--sizes", default="100,300,1000,3000,10000,30000,100000")
+        p.add_argument("--seeds", type=int, default=3, help="seeds for the stochastic methods")
     c.add_argument("--test", required=True, help="held-out dataset from another seed")
-    c.add_argument("--methods", default="nn,ridge,mlp,local_linear,refined",
-                   help=f"comma-separated, from {','.join(METHODS)}")
-    c.add_argument("--sizes", default="100,300,1000,3000,10000,30000,100000")
-    c.add_argument("--seeds", type=int, default=3, help="seeds for the stochastic methods")
+    c.add_argument("--ddpg-sizes", default="100,300,1000,3000",
+                   help="simulator-call budgets for ddpg_her (each is that many solves)")
     c.add_argument("--targets", type=int, default=None, help="use only the first N test targets")
     c.add_argument("--out", default="results/ik")
+    c.add_argument("--models", default=None, help="model store (default OUT/models)")
+    f.add_argument("--models", required=True, help="folder for the fitted models")
+    f.add_argument("--jobs", type=int, default=1, help="processes fitting at once")
     args = parser.parse_args(argv)
     from foamlab import ik        # by module, not __main__, so names pickle and print right
 
     try:
-        sizes = [int(s) for s in args.sizes.split(",")]
-        rows = ik.compare(args.train, args.test, args.out, args.methods.split(","), sizes,
-                          args.seeds, args.targets)
+        sizes, methods = _ints(args.sizes), args.methods.split(",")
+        if args.command == "fit":
+            n = ik.fit_models(Dataset.load(args.train), methods, sizes, tuple(range(args.seeds)),
+                              args.models, args.jobs)
+            print(f"fitted {n} models into {args.models}")
+            return
+        rows = ik.compare(args.train, args.test, args.out, methods, sizes, args.seeds,
+                          args.targets, models=args.models,
+                          sizes_for={"ddpg_her": _ints(args.ddpg_sizes)})
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")

@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 
-__all__ = ["NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined", "DDPGHER"]
+__all__ = ["fit_mlps", "NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined", "DDPGHER"]
 
 
 def _check_xy(X, Y=None):
@@ -121,6 +121,17 @@ class MLP(_Learner):
         self.hidden, self.epochs, self.batch_size, self.lr = hidden, epochs, batch_size, lr
         self.seed, self.low, self.high = seed, low, high
 
+    def _check_params(self):
+        if int(self.epochs) != self.epochs or self.epochs < 1:
+            raise ValueError(f"epochs must be a positive integer, got {self.epochs!r}")
+        if int(self.batch_size) != self.batch_size or self.batch_size < 1:
+            raise ValueError(f"batch_size must be a positive integer, got {self.batch_size!r}")
+        if not 0 <= self.low < self.high <= 1:
+            raise ValueError(f"the activation range must satisfy 0 <= low < high <= 1, "
+                             f"got low={self.low}, high={self.high}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr!r}")
+
     def _net(self, n_in, n_out):
         import torch
 
@@ -132,31 +143,8 @@ class MLP(_Learner):
         return torch.nn.Sequential(*layers)
 
     def fit(self, fingertips, activations):
-        import torch
-
         X, Y = _check_xy(fingertips, activations)
-        torch.manual_seed(self.seed)
-        rng = np.random.default_rng(self.seed)
-        self.mean_, self.scale_ = X.mean(axis=0), X.std(axis=0) + 1e-12
-        Xt = torch.tensor((X - self.mean_) / self.scale_, dtype=torch.float32)
-        # the tanh output t in [-1, 1] maps to low + (high - low) (t + 1) / 2
-        Tt = torch.tensor(2 * (Y - self.low) / (self.high - self.low) - 1, dtype=torch.float32)
-        self.net_ = self._net(X.shape[1], Y.shape[1])
-        opt = torch.optim.Adam(self.net_.parameters(), lr=self.lr, betas=(0.9, 0.999), eps=1e-8)
-        loss_fn = torch.nn.MSELoss()
-        self.loss_curve_ = []
-        for _ in range(self.epochs):
-            perm = torch.as_tensor(rng.permutation(len(X)))
-            total = 0.0
-            for s in range(0, len(X), self.batch_size):
-                idx = perm[s:s + self.batch_size]
-                opt.zero_grad()
-                loss = loss_fn(self.net_(Xt[idx]), Tt[idx])
-                loss.backward()
-                opt.step()
-                total += loss.item() * len(idx)
-            self.loss_curve_.append(total / len(X))
-        self.n_features_in_ = X.shape[1]
+        _train_jointly([self], X, Y)
         return self
 
     def predict(self, target_fingertips):
@@ -166,6 +154,81 @@ class MLP(_Learner):
         with torch.no_grad():
             t = self.net_(torch.tensor((X - self.mean_) / self.scale_, dtype=torch.float32)).numpy()
         return self._clip(self.low + (self.high - self.low) * (t.astype(float) + 1) / 2)
+
+
+def fit_mlps(fingertips, activations, seeds, **params):
+    """Several :class:`MLP` that differ only in ``seed``, trained at once; each ends
+    as it would trained alone (up to float rounding), in about the time of one.
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> X, Y = np.random.default_rng(0).random((50, 6)), np.random.default_rng(1).random((50, 2))
+    >>> [m.seed for m in fit_mlps(X, Y, seeds=[0, 1], epochs=2)]
+    [0, 1]
+    """
+    X, Y = _check_xy(fingertips, activations)
+    models = [MLP(seed=int(s), **params) for s in seeds]
+    if not models:
+        raise ValueError("seeds must name at least one seed")
+    _train_jointly(models, X, Y)
+    return models
+
+
+def _train_jointly(models, X, Y):
+    """Adam on the stacked weights of networks that share everything but the seed.
+
+    Each layer is one batched matrix product over the networks, so the Python and
+    dispatch overhead of a batch of 20 (the bulk of the cost for nets this small)
+    is paid once for all seeds. Adam is elementwise and the loss is the sum of the
+    networks' own losses, so every network gets exactly its own updates: its own
+    initialisation (torch seed) and its own shuffling (numpy seed).
+    """
+    import torch
+
+    m0 = models[0]
+    for m in models:
+        m._check_params()
+    mean, scale = X.mean(axis=0), X.std(axis=0) + 1e-12
+    Xt = torch.tensor((X - mean) / scale, dtype=torch.float32)
+    # the tanh output t in [-1, 1] maps to low + (high - low) (t + 1) / 2
+    Tt = torch.tensor(2 * (Y - m0.low) / (m0.high - m0.low) - 1, dtype=torch.float32)
+    nets = []
+    for m in models:
+        torch.manual_seed(m.seed)
+        nets.append(m._net(X.shape[1], Y.shape[1]))
+    layers = [[layer for layer in net if isinstance(layer, torch.nn.Linear)] for net in nets]
+    W = [torch.stack([ls[k].weight.detach().T for ls in layers]).contiguous().requires_grad_()
+         for k in range(len(layers[0]))]                       # (n_nets, in, out)
+    B = [torch.stack([ls[k].bias.detach() for ls in layers])[:, None, :].contiguous().requires_grad_()
+         for k in range(len(layers[0]))]                       # (n_nets, 1, out)
+    opt = torch.optim.Adam(W + B, lr=m0.lr, betas=(0.9, 0.999), eps=1e-8)
+    rngs = [np.random.default_rng(m.seed) for m in models]
+    n, last = len(X), len(W) - 1
+    curves = []
+    for _ in range(m0.epochs):
+        perms = torch.as_tensor(np.stack([rng.permutation(n) for rng in rngs]))
+        total = torch.zeros(len(models))
+        for s in range(0, n, m0.batch_size):
+            idx = perms[:, s:s + m0.batch_size]
+            h = Xt[idx]
+            for k in range(len(W)):
+                h = torch.baddbmm(B[k], h, W[k])
+                h = torch.tanh(h) if k == last else torch.relu(h)
+            losses = ((h - Tt[idx]) ** 2).mean(dim=(1, 2))     # each net's own MSE
+            opt.zero_grad()
+            losses.sum().backward()
+            opt.step()
+            total += losses.detach() * idx.shape[1]
+        curves.append((total / n).tolist())
+    with torch.no_grad():
+        for j, (m, net, ls) in enumerate(zip(models, nets, layers)):
+            for k, layer in enumerate(ls):
+                layer.weight.copy_(W[k][j].T)
+                layer.bias.copy_(B[k][j, 0])
+            m.net_, m.mean_, m.scale_ = net, mean, scale
+            m.loss_curve_ = [c[j] for c in curves]
+            m.n_features_in_ = X.shape[1]
 
 
 class LocalLinear(_Learner):

@@ -118,3 +118,20 @@ def test_command_line_errors_are_short_and_clear(tmp_path):
     run = subprocess.run([sys.executable, "-m", "foamlab.datasets", "--n", "3", "--out", str(tmp_path / "x.csv")],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and "must be an .npz path" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_locality_chunks_partition_the_samples_into_nearby_cells():
+    from foamlab.datasets import locality_chunks, _chain_order
+
+    A = sample_activations(4000, 10, high=0.5, seed=3)
+    chunks = locality_chunks(A, 250)
+    assert all(len(c) <= 250 for c in chunks)
+    assert np.array_equal(np.sort(np.concatenate(chunks)), np.arange(len(A)))
+
+    def chain_step(idx):
+        sub = A[idx][_chain_order(A[idx])]
+        return np.median(np.linalg.norm(np.diff(sub, axis=0), axis=1))
+
+    random_chunks = np.array_split(np.arange(len(A)), len(chunks))
+    assert np.median([chain_step(c) for c in chunks[:4]]) < \
+        0.9 * np.median([chain_step(c) for c in random_chunks[:4]])

@@ -64,3 +64,39 @@ def test_compare_command_writes_json_csv_png(tmp_path):
     assert (out / "results.csv").read_text().startswith("fit_s,") and (out / "fig9.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="different seed"):
         ik.compare(train, train, tmp_path / "x", ["nn"], [20])
+
+
+def test_compare_resumes_and_reuses_stored_models(tmp_path):
+    train, test = tmp_path / "train.npz", tmp_path / "test.npz"
+    generate("four_finger", 30, seed=0, high=0.3, out=train, progress=False)
+    generate("four_finger", 3, seed=1, high=0.3, out=test, progress=False)
+    out = tmp_path / "ik"
+    first = ik.compare(train, test, out, ["nn", "mlp"], [15], n_seeds=1, progress=None)
+    stored = sorted(p.name for p in (out / "models").glob("*.pkl"))
+    assert stored == ["mlp_n15_seed0.pkl", "nn_n15_seed0.pkl"]
+    calls = []
+    again = ik.compare(train, test, out, ["nn", "mlp"], [15, 30], n_seeds=1,
+                       progress=calls.append)
+    assert again[:2] == first                     # kept, not recomputed
+    assert len(again) == 4 and len(calls) == 2    # only the new size ran
+    # a model store belongs to one training set
+    other = tmp_path / "other.npz"
+    generate("four_finger", 30, seed=2, high=0.3, out=other, progress=False)
+    with pytest.raises(ValueError, match="another training set"):
+        ik.open_model_store(out / "models", foamlab.datasets.Dataset.load(other))
+    with pytest.raises(ValueError, match="another comparison"):
+        ik.compare(other, test, out, ["nn"], [15], progress=None)
+
+
+def test_fit_command_stores_models_that_compare_reuses(tmp_path):
+    train, test = tmp_path / "train.npz", tmp_path / "test.npz"
+    generate("four_finger", 20, seed=0, high=0.3, out=train, progress=False)
+    generate("four_finger", 2, seed=1, high=0.3, out=test, progress=False)
+    models = tmp_path / "models"
+    subprocess.run([sys.executable, "-m", "foamlab.ik", "fit", "--train", str(train), "--methods", "mlp",
+                    "--sizes", "10,20", "--seeds", "2", "--jobs", "2", "--models", str(models)],
+                   check=True, capture_output=True, timeout=600)
+    assert len(list(models.glob("mlp_*.pkl"))) == 4
+    rows = ik.compare(train, test, tmp_path / "ik", ["mlp"], [10, 20], n_seeds=2, models=models,
+                      progress=None)
+    assert all(r["fit_s"] > 0 for r in rows) and len(rows) == 4

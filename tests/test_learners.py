@@ -103,3 +103,15 @@ def test_ddpg_her_trains_and_predicts(finger_data):
     assert pred.shape == (3, hand.n_tendons) and pred.min() >= 0 and pred.max() <= 1
     with pytest.raises(ValueError, match="simulator"):
         learners.DDPGHER().fit(train.fingertips, train.activations)
+
+
+def test_mlps_trained_jointly_match_mlps_trained_alone():
+    rng = np.random.default_rng(0)
+    X, Y = rng.random((60, 6)), rng.random((60, 3))
+    joint = learners.fit_mlps(X, Y, seeds=[3, 4], epochs=4)
+    for m in joint:
+        alone = learners.MLP(epochs=4, seed=m.seed).fit(X, Y)
+        assert np.allclose(m.predict(X), alone.predict(X), atol=1e-5)
+    assert not np.allclose(joint[0].predict(X), joint[1].predict(X), atol=1e-3)
+    with pytest.raises(ValueError, match="epochs"):
+        learners.MLP(epochs=0).fit(X, Y)

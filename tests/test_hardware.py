@@ -1,0 +1,267 @@
+"""Glove and servo drivers against their pseudo-terminal emulators: protocols, faults, safety."""
+import json
+import time
+
+import numpy as np
+import pytest
+import serial
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from foamlab.hardware import (CyberGlove, CyberGloveEmulator, DynamixelEmulator, DynamixelServos,
+                              GloveCalibration, GloveDisconnected, GloveTimeout, GloveUnplugged,
+                              MaestroEmulator, MaestroServos, TendonCalibration, dynamixel_crc,
+                              guided_calibration, sensor_names)
+
+
+def wait_for(predicate, timeout=2.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+# ------------------------------------------------------------------------- glove
+@pytest.mark.parametrize("n", [18, 22])
+def test_glove_reports_its_sensors_and_polls_records(n):
+    with CyberGloveEmulator(n_sensors=n) as emu, CyberGlove(emu.port) as glove:
+        assert glove.n_sensors == n and len(sensor_names(n)) == n
+        raw = glove.read_raw()
+        assert raw.shape == (n,) and raw.dtype.kind == "i" and 1 <= raw.min() and raw.max() <= 254
+        assert glove.status() == {"initialized": True, "plugged_in": True}
+        assert emu.commands[:2] == ["?S", "G"]
+
+
+def test_glove_resynchronises_and_discards_bad_records():
+    with CyberGloveEmulator() as emu, CyberGlove(emu.port) as glove:
+        emu.garble(11)
+        assert glove.read_raw().shape == (22,)
+        emu.bad_record()
+        assert glove.read_raw().min() >= 1                      # the record with a 0 was dropped
+        assert glove.stats["bad_records"] == 1 and emu.commands.count("G") == 3
+
+
+def test_glove_faults_are_clear_errors_and_never_hang():
+    with CyberGloveEmulator() as emu, CyberGlove(emu.port, timeout=0.1, retries=2) as glove:
+        emu.unplug()
+        with pytest.raises(GloveUnplugged, match="not plugged"):
+            glove.read_raw()
+        emu.replug()
+        emu.stall(1.0)
+        t0 = time.monotonic()
+        with pytest.raises(GloveTimeout, match="no valid record"):
+            glove.read_raw()
+        assert time.monotonic() - t0 < 0.6
+        time.sleep(0.7)
+        assert glove.read_raw().shape == (22,)                # the glove is back
+        emu.vanish()
+        with pytest.raises(GloveDisconnected, match="vanished"):
+            glove.read_raw()
+        with pytest.raises(GloveDisconnected, match="cannot open"):
+            glove.reconnect(attempts=2, wait=0.01)
+
+
+def test_glove_reconnects_when_the_port_comes_back(tmp_path):
+    with CyberGloveEmulator() as emu:
+        glove = CyberGlove(emu.port)
+        glove.close()
+        with pytest.raises(GloveDisconnected, match="closed"):
+            glove.read_raw()
+        assert glove.reconnect().read_raw().shape == (22,)
+        glove.close()
+
+
+def test_glove_streams_in_both_modes_and_stops_the_glove():
+    with CyberGloveEmulator(stream_hz=200) as emu, CyberGlove(emu.port) as glove:
+        polled = list(glove.stream(rate_hz=100, n=20))
+        rate = (len(polled) - 1) / (polled[-1].time - polled[0].time)
+        assert 80 < rate < 120
+        streamed = list(glove.stream(mode="glove", n=20))
+        assert len(streamed) == 20 and "S" in emu.commands
+        assert wait_for(lambda: "stop" in emu.commands)
+        assert glove.read_raw().shape == (22,)                # polling works after a stream
+        with pytest.raises(ValueError, match="mode"):
+            next(glove.stream(mode="fast"))
+
+
+def test_two_point_calibration_recovers_joint_angles(tmp_path):
+    with CyberGloveEmulator(noise=0.3, seed=4) as emu, CyberGlove(emu.port) as glove:
+        with pytest.raises(ValueError, match="not calibrated"):
+            glove.read_angles()
+        lo, hi = np.full(22, 0.1), np.full(22, 1.2)
+        readings = []
+        for pose in (lo, hi):
+            emu.set_angles(pose)
+            readings.append(np.mean([glove.read_raw() for _ in range(30)], axis=0))
+        glove.calibration = GloveCalibration.from_two_points(readings[0], lo, readings[1], hi)
+        probe = np.linspace(0.2, 1.0, 22)
+        emu.set_angles(probe)
+        angles = np.mean([glove.read_angles() for _ in range(30)], axis=0)
+        assert np.abs(angles - probe).max() < 0.02              # about a degree
+        path = glove.calibration.save(tmp_path / "glove.json")
+        again = GloveCalibration.load(path)
+        assert np.allclose(again.gain, glove.calibration.gain) and again.names[4] == "index_mcp"
+        assert json.loads(path.read_text())["sensors"][0]["name"] == "thumb_rotation"
+    (tmp_path / "bad.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a foamlab glove calibration"):
+        GloveCalibration.load(tmp_path / "bad.json")
+    with pytest.raises(ValueError, match="same raw value"):
+        GloveCalibration.from_two_points([5, 5], [0, 0], [5, 9], [1, 1])
+
+
+def test_guided_calibration_fits_every_sensor_from_three_poses():
+    from foamlab.hardware import CALIBRATION_POSES
+
+    with CyberGloveEmulator(noise=0.3, seed=2) as emu, CyberGlove(emu.port) as glove:
+        asked = []
+
+        def ready(name, text):
+            asked.append(name)
+            emu.set_angles(dict((p[0], p[2]) for p in CALIBRATION_POSES)[name])
+
+        cal = guided_calibration(glove, samples=10, ready=ready)
+        assert asked == ["flat", "fist", "spread"] and glove.calibration is cal
+        emu.set_angles(np.full(22, 0.4))
+        assert np.abs(glove.read_angles() - 0.4).max() < 0.05
+
+
+# ------------------------------------------------------------------------ servos
+def test_maestro_compact_protocol_bytes_are_exactly_the_manuals():
+    cal = TendonCalibration([6000, 6000], [7000, 7000])
+    with MaestroEmulator() as emu, MaestroServos(emu.port, channels=[0, 2], calibration=cal) as servos:
+        servos.set_activations([0.0, 0.0])
+        assert wait_for(lambda: len(emu.log) >= 2)
+        assert bytes(emu.received) == bytes.fromhex("84007 02E 8402702E".replace(" ", ""))
+        assert emu.targets[0] == emu.targets[2] == 6000 and servos.get_position(1) == 6000
+    with MaestroEmulator() as emu, MaestroServos(emu.port, channels=[3, 4], calibration=cal) as servos:
+        servos.set_activations([0.0, 0.0])
+        assert wait_for(lambda: emu.targets[3:5] == [6000, 6000])
+        assert bytes(emu.received).startswith(bytes.fromhex("9F0203702E702E"))
+
+
+def test_maestro_emulator_flags_framing_errors():
+    with MaestroEmulator() as emu:
+        port = serial.Serial(emu.port, 9600, timeout=0.5)
+        port.write(bytes([0x84, 0x00, 0x80, 0x2E]))          # top bit set in a data byte
+        port.write(bytes([0xA1]))
+        assert port.read(2) == bytes([8, 0])                 # serial protocol error bit
+        assert emu.errors and emu.targets[0] == 0
+        port.close()
+
+
+def test_dynamixel_sdk_talks_to_the_emulator():
+    from dynamixel_sdk import COMM_SUCCESS, PacketHandler, PortHandler
+
+    with DynamixelEmulator(ids=[1, 2]) as emu:
+        port = PortHandler(emu.port)
+        assert port.openPort() and port.setBaudRate(57600)
+        ph = PacketHandler(2.0)
+        model, result, error = ph.ping(port, 1)
+        assert (model, result, error) == (1060, COMM_SUCCESS, 0)
+        assert ph.write1ByteTxRx(port, 2, 64, 1) == (COMM_SUCCESS, 0)
+        assert ph.write4ByteTxRx(port, 2, 116, 3000) == (COMM_SUCCESS, 0)
+        value, result, _ = ph.read4ByteTxRx(port, 2, 132)
+        assert (value, result) == (3000, COMM_SUCCESS)
+        port.closePort()
+    # the protocol notes' examples, byte for byte
+    assert dynamixel_crc(bytes.fromhex("FFFFFD0001030001")).to_bytes(2, "little") == bytes.fromhex("194E")
+    assert dynamixel_crc(bytes.fromhex("FFFFFD000109000374000002000 0".replace(" ", ""))) == 0x89CA
+
+
+def test_dynamixel_emulator_answers_a_bad_crc_with_the_crc_error():
+    with DynamixelEmulator(ids=[1]) as emu:
+        port = serial.Serial(emu.port, 57600, timeout=0.5)
+        port.write(bytes.fromhex("FFFFFD00010300011900"))     # ping with a wrong CRC
+        status = port.read(11)
+        assert status[7] == 0x55 and status[8] == 3 and emu.errors
+        port.close()
+
+
+def test_dynamixel_servos_sync_write_and_leave_the_tendons_slack():
+    cal = TendonCalibration([2000, 2100, 2200], [3000, 1100, 3200], units="ticks")
+    with DynamixelEmulator(ids=[1, 2, 3]) as emu:
+        with DynamixelServos(emu.port, ids=[1, 2, 3], calibration=cal, max_rate=100.0) as servos:
+            assert emu.torque() == {1: True, 2: True, 3: True}
+            servos.set_activations([1.0, 1.0, 0.5])
+            assert wait_for(lambda: emu.goal_positions() == {1: 3000, 2: 1100, 3: 2700})
+            assert servos.present_positions() == {1: 3000, 2: 1100, 3: 2700}
+            assert any(entry[1] == "write" and entry[3] == 116 for entry in emu.log)
+        assert wait_for(lambda: emu.goal_positions() == {1: 2000, 2: 2100, 3: 2200})  # slack on close
+        assert emu.torque() == {1: False, 2: False, 3: False}
+
+
+# ------------------------------------------------------------------------ safety
+@pytest.fixture
+def maestro():
+    cal = TendonCalibration([6000, 6200, 6400], [7000, 5200, 7400])
+    with MaestroEmulator() as emu:
+        servos = MaestroServos(emu.port, channels=[0, 1, 2], calibration=cal, max_rate=1.0)
+        yield emu, servos, cal
+        servos.close()
+
+
+def test_bad_input_never_reaches_the_motor_and_releases(maestro):
+    emu, servos, cal = maestro
+    servos.move_to([0.3, 0.3, 0.3])
+    for bad in ([np.nan, 0, 0], [0, 0], [[0, 0, 0]], ["a", 0, 0]):
+        with pytest.raises(ValueError):
+            servos.set_activations(bad)
+        assert servos.sent[-1][1].tolist() == [6000, 6200, 6400]   # released
+    assert wait_for(lambda: emu.targets[:3] == [6000, 6200, 6400])
+
+
+def test_commands_are_rate_limited_and_clamped(maestro):
+    emu, servos, cal = maestro
+    a = servos.set_activations([5.0, -3.0, 1.0])              # far out of range
+    assert np.all(a <= 0.05 + 1e-9) and np.all(a >= 0)        # 1/s x at most 0.05 s
+    servos.move_to([1.0, 1.0, 1.0])
+    steps = np.diff([s[1] for s in servos.sent], axis=0)
+    assert np.abs(steps[:, 0]).max() <= 1000 * 0.05 + 1      # never more than the limit per command
+
+
+def test_tendons_go_slack_on_exceptions_and_interrupts():
+    cal = TendonCalibration([6000], [7000])
+    with MaestroEmulator() as emu:
+        for exc in (RuntimeError, KeyboardInterrupt):
+            with pytest.raises(exc):
+                with MaestroServos(emu.port, channels=[0], calibration=cal, max_rate=100.0) as servos:
+                    servos.move_to([1.0])
+                    assert wait_for(lambda: emu.targets[0] == 7000)
+                    raise exc()
+            assert wait_for(lambda: emu.targets[0] == 6000)
+            assert servos.closed
+
+
+def test_uncalibrated_servos_refuse_activations():
+    with MaestroEmulator() as emu, MaestroServos(emu.port, channels=[0]) as servos:
+        with pytest.raises(ValueError, match="calibrate"):
+            servos.set_activations([0.5])
+        servos.jog(0, 6500)
+        with pytest.raises(ValueError, match="outside the device's range"):
+            servos.jog(0, 9000)
+        assert wait_for(lambda: emu.targets[0] == 6500)
+
+
+def test_tendon_calibration_file_round_trip(tmp_path):
+    cal = TendonCalibration([6000, 6100], [7000, 5100], names=("a", "b"), units="quarter-us")
+    again = TendonCalibration.load(cal.save(tmp_path / "t.json"))
+    assert again.names == ("a", "b") and again.to_device([1, 1]).tolist() == [7000, 5100]
+    (tmp_path / "x.json").write_text("[]")
+    with pytest.raises(ValueError, match="not a foamlab tendon calibration"):
+        TendonCalibration.load(tmp_path / "x.json")
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=64), min_size=0, max_size=5))
+def test_no_command_ever_leaves_the_calibrated_range(maestro, values):
+    emu, servos, cal = maestro
+    try:
+        servos.set_activations(values)
+    except ValueError:
+        pass
+    for _, targets in servos.sent:
+        assert np.all(targets >= cal.low) and np.all(targets <= cal.high)
+    for entry in emu.log:
+        assert cal.low[entry[2]] <= entry[3] <= cal.high[entry[2]]
