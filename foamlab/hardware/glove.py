@@ -345,15 +345,14 @@ class CyberGlove:
         return {"initialized": bool(value[0] & 1), "plugged_in": bool(value[0] & 2)}
 
     def _parse_record(self, answer: bytes, header: bytes):
-        k = answer.rfind(header, 0, max(len(answer) - self.n_sensors, 0) + 1)
-        if k < 0:
-            return None
+        # a record ends with its n sensor bytes, so its header sits n + 1 bytes from the
+        # end (sensor bytes may equal the header's code); anything before is garbage
+        k = len(answer) - self.n_sensors - 1
+        if k < 0 or answer[k:k + 1] != header:
+            return None                   # a 0 inside cut it short, or bytes were lost
         if k > 0:
             self.stats["resyncs"] += 1
-        body = answer[k + 1:]
-        if len(body) != self.n_sensors:
-            return None                   # a 0 inside cut it short, or bytes were lost
-        return np.frombuffer(body, np.uint8).astype(np.int64)
+        return np.frombuffer(answer[k + 1:], np.uint8).astype(np.int64)
 
     def read_raw(self) -> np.ndarray:
         """Poll one record: the raw sensor bytes as an int array (n_sensors,)."""
