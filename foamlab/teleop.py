@@ -193,15 +193,17 @@ class Session:
     3
     """
 
-    def __init__(self, path):
-        self.path = Path(path)
+    def __init__(self, path, readonly=False):
+        self.path, self.readonly = Path(path), bool(readonly)
         if not self.path.exists():
             raise FileNotFoundError(f"no session at {self.path}; create one with Session.create")
-        self._con = sqlite3.connect(self.path, timeout=10.0, isolation_level=None,
-                                    check_same_thread=False)
+        target = f"file:{self.path.resolve()}?mode=ro" if readonly else str(self.path)
+        self._con = sqlite3.connect(target, timeout=10.0, isolation_level=None,
+                                    check_same_thread=False, uri=readonly)
         try:
-            self._con.execute("PRAGMA journal_mode=WAL")
-            self._con.execute("PRAGMA synchronous=FULL")
+            if not readonly:
+                self._con.execute("PRAGMA journal_mode=WAL")
+                self._con.execute("PRAGMA synchronous=FULL")
             meta = dict(self._con.execute("SELECT key, value FROM meta"))
         except sqlite3.DatabaseError as err:
             self._con.close()
@@ -243,6 +245,17 @@ class Session:
     def close(self):
         self._con.close()
 
+    def archive(self, path):
+        """Write a self-contained copy (no WAL side files), e.g. to ship or share."""
+        path = Path(path)
+        if path.exists():
+            raise ValueError(f"{path} exists; choose a new file")
+        dest = sqlite3.connect(path)
+        self._con.backup(dest)
+        dest.execute("PRAGMA journal_mode=DELETE")
+        dest.close()
+        return path
+
     def __enter__(self):
         return self
 
@@ -265,6 +278,8 @@ class Session:
 
     def record(self, pose_id, repetition, raw, angles=None):
         """Store one recording and commit it before returning."""
+        if self.readonly:
+            raise ValueError(f"{self.path} is open read-only (a shipped session): copy it to record more")
         raw = np.asarray(raw, float).ravel()
         if raw.size != len(self.sensor_names) or not np.all(np.isfinite(raw)):
             raise ValueError(f"a recording needs {len(self.sensor_names)} finite glove values")
@@ -354,7 +369,7 @@ class GloveMapping:
 
     def fit(self, angles, activations, groups=None):
         from sklearn.kernel_ridge import KernelRidge
-        from sklearn.model_selection import GridSearchCV, GroupKFold, KFold
+        from threadpoolctl import threadpool_limits
 
         X, Y = np.asarray(angles, float), np.asarray(activations, float)
         if X.ndim != 2 or Y.ndim != 2 or len(X) != len(Y) or len(X) < 3:
@@ -362,16 +377,11 @@ class GloveMapping:
                              f"got {X.shape} and {Y.shape}")
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
             raise ValueError("angles and activations must be finite (is the glove calibrated?)")
-        self.mean_ = X.mean(axis=0)
-        n_groups = len(np.unique(groups)) if groups is not None else len(X)
-        folds = max(2, min(self.cv, n_groups))
-        splitter = GroupKFold(folds) if groups is not None else KFold(folds, shuffle=True, random_state=0)
-        search = GridSearchCV(KernelRidge(kernel="linear"), {"alpha": list(self.alphas)}, cv=splitter,
-                              scoring="neg_mean_squared_error")
-        # the linear kernel has no intercept: centre the angles, fit the mean activation
-        self.offset_ = Y.mean(axis=0)
-        search.fit(X - self.mean_, Y - self.offset_, groups=groups)
-        self.model_, self.alpha_ = search.best_estimator_, float(search.best_params_["alpha"])
+        with threadpool_limits(1):      # small problems: extra BLAS threads only contend
+            self.alpha_, self.cv_mse_ = _cv_alpha(X, Y, groups, np.asarray(self.alphas, float), self.cv)
+            # the linear kernel has no intercept: centre the angles, fit the mean activation
+            self.mean_, self.offset_ = X.mean(axis=0), Y.mean(axis=0)
+            self.model_ = KernelRidge(kernel="linear", alpha=self.alpha_).fit(X - self.mean_, Y - self.offset_)
         self.n_features_in_ = X.shape[1]
         return self
 
@@ -382,6 +392,28 @@ class GloveMapping:
         if X.shape[1] != self.n_features_in_:
             raise ValueError(f"expected {self.n_features_in_} glove angles, got {X.shape[1]}")
         return np.clip(self.model_.predict(X - self.mean_) + self.offset_, self.low, self.high)
+
+
+def _cv_alpha(X, Y, groups, alphas, cv):
+    """The alpha with the least cross-validated squared error (folds hold out whole
+    groups). A linear-kernel ridge model equals primal ridge regression, so each
+    fold needs one SVD of its centred angles for every alpha at once."""
+    from sklearn.model_selection import GroupKFold, KFold
+
+    n_groups = len(np.unique(groups)) if groups is not None else len(X)
+    folds = max(2, min(int(cv), n_groups))
+    splitter = GroupKFold(folds) if groups is not None else KFold(folds, shuffle=True, random_state=0)
+    sse = np.zeros(len(alphas))
+    for tr, te in splitter.split(X, Y, groups):
+        mx, my = X[tr].mean(axis=0), Y[tr].mean(axis=0)
+        U, sv, Vt = np.linalg.svd(X[tr] - mx, full_matrices=False)
+        UtY = U.T @ (Y[tr] - my)
+        Xte = (X[te] - mx) @ Vt.T
+        for k, alpha in enumerate(alphas):
+            pred = Xte @ ((sv / (sv ** 2 + alpha))[:, None] * UtY) + my
+            sse[k] += np.sum((np.clip(pred, 0, 1) - Y[te]) ** 2)
+    mse = sse / Y.size
+    return float(alphas[int(np.argmin(mse))]), mse
 
 
 def evaluate_mapping(angles, activations, groups, n_splits=5, **params) -> dict:
@@ -556,41 +588,87 @@ class LoopStats:
                 "latency_ms_p99": p(self.latency_ms, 99), "mirror_frames": self.mirror_frames}
 
 
+def _mirror_worker(hand, options, conn):
+    """Child process: solve the latest activations it is sent, send back positions."""
+    from .simulator import Simulator
+
+    sim = Simulator(hand, **options)
+    prev = sim.solve(np.zeros(hand.n_tendons))     # compiles and warms up before the loop
+    conn.send("ready")
+    while True:
+        a = conn.recv()
+        while conn.poll():                  # only the newest request matters
+            a = conn.recv()
+        if a is None:
+            return
+        res = sim.solve(a, x0=prev)
+        prev = res if res.converged else None
+        conn.send((res.x, res.tendon_tensions, res.converged))
+
+
 class _Mirror(threading.Thread):
-    """Solves the latest commanded activations and draws them, as fast as it can,
-    without ever holding up the control loop (stale requests are dropped)."""
+    """The virtual hand beside the control loop: a child process solves the latest
+    commanded activations (stale ones are dropped) and this thread draws them.
+    The solver runs in another process because it would otherwise hold Python's
+    GIL for milliseconds at a time and slow the loop (and in-process emulators)."""
 
     def __init__(self, simulator, scene):
+        import multiprocessing as mp
+
         super().__init__(daemon=True)
-        self.sim, self.scene = simulator, scene
-        self._latest, self._event, self._stop = None, threading.Event(), threading.Event()
-        self.frames, self.error = 0, None
+        self.scene, self.frames, self.error = scene, 0, None
+        ctx = mp.get_context("spawn")        # no fork: the loop process has threads
+        self._conn, child = ctx.Pipe()
+        options = {"material": simulator.material, "tendon_stiffness": simulator.tendon_stiffness,
+                   "pin_stiffness": simulator.pin_stiffness, "gravity": simulator.gravity,
+                   "force_tol": simulator.force_tol}
+        self._proc = ctx.Process(target=_mirror_worker, args=(simulator.hand, options, child), daemon=True)
+        self._proc.start()
+        # wait until the solver is up, so its start-up does not slow the loop's first cycles
+        if not self._conn.poll(120.0) or self._conn.recv() != "ready":
+            self._proc.terminate()
+            raise RuntimeError("the virtual hand's solver process did not start")
+        self._halt = threading.Event()
+        self._latest = None
+        self._lock = threading.Lock()
 
     def request(self, a):
-        self._latest = np.array(a)
-        self._event.set()
+        with self._lock:
+            self._latest = np.array(a)
 
     def run(self):
-        prev = None
-        while not self._stop.is_set():
-            if not self._event.wait(0.05):
+        while not self._halt.is_set():
+            with self._lock:
+                a, self._latest = self._latest, None
+            if a is None:
+                time.sleep(0.002)
                 continue
-            self._event.clear()
-            a = self._latest
             try:
-                res = self.sim.solve(a, x0=prev)
-                if res.converged:
-                    prev = res
+                self._conn.send(a)
+                waited = 0.0
+                while not self._conn.poll(0.1):
+                    waited += 0.1
+                    if not self._proc.is_alive() or waited > 60.0:
+                        raise RuntimeError(f"the virtual hand's solver process stopped "
+                                           f"(exit code {self._proc.exitcode})")
+                x, tensions, _ = self._conn.recv()
                 if self.scene is not None:
-                    self.scene.update(res)
+                    self.scene.update(x, tensions)
                 self.frames += 1
             except Exception as err:              # shown after the loop, never kills it
                 self.error = err
                 return
 
     def stop(self):
-        self._stop.set()
-        self.join(timeout=5.0)
+        self._halt.set()
+        self.join(timeout=30.0)
+        try:
+            self._conn.send(None)
+        except Exception:
+            pass
+        self._proc.join(timeout=5.0)
+        if self._proc.is_alive():
+            self._proc.terminate()
 
 
 def teleoperate(glove, mapping, servos=None, simulator=None, scene=None, duration=None, cycles=None,
@@ -647,3 +725,40 @@ def teleoperate(glove, mapping, servos=None, simulator=None, scene=None, duratio
             if mirror.error is not None:
                 raise RuntimeError(f"the virtual hand stopped: {mirror.error}") from mirror.error
     return stats
+
+
+def main(argv=None):
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m foamlab.teleop",
+                                     description="Lab-bench sessions (synthetic ones included).")
+    sub = parser.add_subparsers(dest="command", required=True)
+    syn = sub.add_parser("synthetic", help="make a SYNTHETIC glove session with the virtual operator")
+    syn.add_argument("--out", required=True, help="session file to write (.sqlite)")
+    syn.add_argument("--hand", default="four_finger")
+    syn.add_argument("--poses", type=int, default=120)
+    syn.add_argument("--repetitions", type=int, default=5)
+    syn.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    from . import hands
+
+    out = Path(args.out)
+    if out.exists():
+        parser.error(f"{out} exists; choose a new file")
+    try:
+        names = getattr(hands, args.hand)().tendon_names
+    except AttributeError:
+        parser.error(f"unknown hand {args.hand!r}")
+    work = out.with_name(out.stem + ".work.sqlite")
+    session = synthetic_session(work, names, PoseSet.paper_default(names, n=args.poses, seed=args.seed),
+                                repetitions=args.repetitions, seed=args.seed)
+    session.archive(out)
+    session.close()
+    for suffix in ("", "-wal", "-shm"):
+        Path(str(work) + suffix).unlink(missing_ok=True)
+    d = Session(out, readonly=True).arrays()
+    print(f"wrote {out}: {len(d['pose_id'])} SYNTHETIC recordings of {len(np.unique(d['pose_id']))} poses")
+
+
+if __name__ == "__main__":
+    main()
