@@ -8,7 +8,6 @@ tets with TetGen, tendons snapped to surface nodes), which is how that file was 
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np

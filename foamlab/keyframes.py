@@ -12,12 +12,13 @@ File format (JSON)::
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ._util import read_json, write_json
 
 __all__ = ["Keyframes"]
 
@@ -93,24 +94,18 @@ class Keyframes:
 
     # ------------------------------------------------------------------ files
     def save(self, path) -> Path:
-        path = Path(path)
-        path.write_text(json.dumps({
-            "format": "foamlab-keyframes", "version": 1, "tendons": list(self.tendon_names),
+        return write_json(path, "foamlab-keyframes", {
+            "tendons": list(self.tendon_names),
             "keyframes": [{"t": float(t), "activations": a.tolist()}
-                          for t, a in zip(self.times, self.activations)]}, indent=1))
-        return path
+                          for t, a in zip(self.times, self.activations)]})
 
     @classmethod
     def load(cls, path):
-        path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-            if doc.get("format") != "foamlab-keyframes":
-                raise KeyError("format")
+        def build(doc):
             keys = doc["keyframes"]
             return cls([k["t"] for k in keys], [k["activations"] for k in keys], tuple(doc["tendons"]))
-        except (KeyError, TypeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path} is not a foamlab keyframes file ({err})") from None
+
+        return read_json(path, "foamlab-keyframes", "keyframes", build)
 
     # ------------------------------------------------------------------ output
     def preview(self, simulator, scene=None, rate_hz=10.0, kind="smooth"):

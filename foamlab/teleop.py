@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._util import Pacer
+
 __all__ = ["PoseSet", "Session", "collect", "GloveMapping", "evaluate_mapping", "teleoperate",
            "LoopStats", "VirtualOperator", "synthetic_session", "compare_pose_sets"]
 
@@ -685,9 +687,8 @@ def teleoperate(glove, mapping, servos=None, simulator=None, scene=None, duratio
     mirror = _Mirror(simulator, scene) if simulator is not None else None
     if mirror is not None:
         mirror.start()
-    period = 1.0 / rate_hz
+    pacer = Pacer(rate_hz)
     t_start = time.monotonic()
-    next_t = t_start
     try:
         while True:
             now = time.monotonic()
@@ -709,12 +710,7 @@ def teleoperate(glove, mapping, servos=None, simulator=None, scene=None, duratio
             stats.cycles += 1
             if on_cycle is not None:
                 on_cycle(stats, a)
-            next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                next_t = time.monotonic()
+            pacer.wait()
     finally:
         stats.seconds = time.monotonic() - t_start
         if servos is not None:

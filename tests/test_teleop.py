@@ -1,10 +1,8 @@
 """Sessions that lose nothing, the glove mapping, pose sets, teleoperation and keyframes."""
-import os
 import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 import pytest

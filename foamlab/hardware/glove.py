@@ -12,13 +12,13 @@ before a header byte is skipped (resynchronisation).
 """
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .._util import Pacer, read_json, write_json
 from ._pty import PtyDevice
 
 __all__ = ["CyberGlove", "CyberGloveEmulator", "GloveCalibration", "GloveRecord", "GloveError",
@@ -140,24 +140,20 @@ class GloveCalibration:
         return self.gain * raw + self.offset
 
     def save(self, path) -> Path:
-        path = Path(path)
-        path.write_text(json.dumps({
-            "format": "foamlab-glove-calibration", "version": 1, "units": "angle_rad = gain * raw + offset",
+        return write_json(path, "foamlab-glove-calibration", {
+            "units": "angle_rad = gain * raw + offset",
             "sensors": [{"name": n, "gain": float(g), "offset": float(o)}
                         for n, g, o in zip(self.names, self.gain, self.offset)],
-            "metadata": self.metadata}, indent=1))
-        return path
+            "metadata": self.metadata})
 
     @classmethod
     def load(cls, path):
-        path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
+        def build(doc):
             sensors = doc["sensors"]
             return cls([s["gain"] for s in sensors], [s["offset"] for s in sensors],
                        tuple(s["name"] for s in sensors), doc.get("metadata", {}))
-        except (KeyError, TypeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path} is not a foamlab glove calibration file ({err})") from None
+
+        return read_json(path, "foamlab-glove-calibration", "glove calibration", build)
 
 
 #: poses for the guided calibration: name, what to tell the operator, and the joint
@@ -396,17 +392,11 @@ class CyberGlove:
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         count = 0
         if mode == "poll":
-            period = 0.0 if rate_hz is None else 1.0 / rate_hz
-            next_t = time.monotonic()
+            pacer = Pacer(rate_hz)
             while n is None or count < n:
                 yield self.record()
                 count += 1
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                else:
-                    next_t = time.monotonic()
+                pacer.wait()
             return
         self._io("reset_input_buffer")
         self._write(b"S")

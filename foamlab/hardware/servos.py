@@ -14,13 +14,14 @@ bad reaches a motor:
 from __future__ import annotations
 
 import atexit
-import json
 import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .._util import read_json, write_json
 
 __all__ = ["TendonCalibration", "MaestroServos", "DynamixelServos", "ServoError",
            "MAESTRO_LIMITS", "DYNAMIXEL_LIMITS"]
@@ -84,24 +85,20 @@ class TendonCalibration:
         return np.clip(pos, self.low, self.high).astype(np.int64)
 
     def save(self, path) -> Path:
-        path = Path(path)
-        path.write_text(json.dumps({
-            "format": "foamlab-tendon-calibration", "version": 1, "units": self.units,
+        return write_json(path, "foamlab-tendon-calibration", {
+            "units": self.units,
             "tendons": [{"name": n, "slack": float(s), "full": float(f)}
                         for n, s, f in zip(self.names, self.slack, self.full)],
-            "metadata": self.metadata}, indent=1))
-        return path
+            "metadata": self.metadata})
 
     @classmethod
     def load(cls, path):
-        path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
+        def build(doc):
             t = doc["tendons"]
             return cls([x["slack"] for x in t], [x["full"] for x in t], tuple(x["name"] for x in t),
                        doc.get("units", "device units"), doc.get("metadata", {}))
-        except (KeyError, TypeError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path} is not a foamlab tendon calibration file ({err})") from None
+
+        return read_json(path, "foamlab-tendon-calibration", "tendon calibration", build)
 
 
 _OPEN = weakref.WeakSet()
