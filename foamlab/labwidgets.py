@@ -100,18 +100,39 @@ class KeyframeEditor:
 
 
 class LoopMonitor:
-    """A line of text with the loop rate and our own time per cycle, refreshed every
-    ``every`` cycles (use ``monitor.on_cycle`` as teleoperate's on_cycle)."""
+    """A line of text with the loop's rate and our own time per cycle. Pass
+    ``monitor.on_cycle`` as teleoperate's ``on_cycle``: it only stores the latest
+    figures; a background thread redraws the text a few times a second (a widget
+    update from inside the loop can block it for many milliseconds)."""
 
-    def __init__(self, every=50):
+    def __init__(self, every=50, refresh_s=0.25):
         import ipywidgets as w
 
-        self.every, self.widget = every, w.HTML("waiting for the loop ...")
+        self.every, self.refresh_s = every, refresh_s
+        self.widget = w.HTML("waiting for the loop ...")
+        self._latest, self._thread = None, None
 
     def on_cycle(self, stats, activations):
-        if stats.cycles % self.every:
-            return
-        own = np.median(stats.own_ms[-self.every:])
-        glove = np.median(stats.glove_ms[-self.every:])
-        self.widget.value = (f"cycle {stats.cycles}: our code {own:.2f} ms, glove {glove:.2f} ms, "
-                             f"activations " + " ".join(f"{v:.2f}" for v in activations))
+        if stats.cycles % self.every == 0:
+            self._latest = (stats.cycles, list(stats.own_ms[-self.every:]),
+                            list(stats.glove_ms[-self.every:]), np.array(activations))
+            if self._thread is None or not self._thread.is_alive():
+                import threading
+
+                self._thread = threading.Thread(target=self._redraw, daemon=True)
+                self._thread.start()
+
+    def _redraw(self):
+        import time
+
+        shown, idle = None, 0.0
+        while idle < 2.0:
+            latest = self._latest
+            if latest is not None and latest is not shown:
+                cycles, own, glove, a = latest
+                self.widget.value = (f"cycle {cycles}: our code {np.median(own):.2f} ms, glove "
+                                     f"{np.median(glove):.2f} ms, activations "
+                                     + " ".join(f"{v:.2f}" for v in a))
+                shown, idle = latest, 0.0
+            time.sleep(self.refresh_s)
+            idle += self.refresh_s

@@ -591,8 +591,16 @@ class LoopStats:
 
 
 def _mirror_worker(hand, options, conn):
-    """Child process: solve the latest activations it is sent, send back positions."""
+    """Child process: solve the latest activations it is sent, send back positions.
+    It runs at low priority: on a busy machine the control loop comes first."""
+    import os
+
     from .simulator import Simulator
+
+    try:
+        os.nice(10)
+    except (AttributeError, OSError):
+        pass
 
     sim = Simulator(hand, **options)
     prev = sim.solve(np.zeros(hand.n_tendons))     # compiles and warms up before the loop
