@@ -15,11 +15,11 @@ from .simulator import Simulator, SolveResult, SolverError
 from . import hands, meshing, viz
 
 __all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing", "viz",
-           "datasets", "learners", "ik", "rl"]
+           "datasets", "learners", "ik", "rl", "hardware", "teleop", "keyframes", "labwidgets"]
 __version__ = "0.1.0"
 
-# heavier chapters (scikit-learn, torch, Dask, stable-baselines3) load on first use
-_LAZY = {"datasets", "learners", "ik", "rl", "bench"}
+# heavier chapters (scikit-learn, torch, Dask, stable-baselines3, pyserial) load on first use
+_LAZY = {"datasets", "learners", "ik", "rl", "bench", "hardware", "teleop", "keyframes", "labwidgets"}
 
 
 def __getattr__(name):
