@@ -255,6 +255,7 @@ def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=p
         tasks.setdefault((name, size) if name == "mlp" else (name, size, seed), []).append(seed)
     order = sorted(tasks, key=lambda t: -t[1])           # largest first: best packing
     if jobs <= 1:
+        _one_thread()                   # nets this small only lose from more threads
         for t in order:
             progress and progress(f"fitted {_fit_stored(train, t, tasks[t], models)}")
         return len(todo)
