@@ -521,8 +521,7 @@ def synthetic_session(path, tendon_names, poses: PoseSet | None = None, repetiti
     with CyberGloveEmulator(seed=glove_seed) as emu, CyberGlove(emu.port) as glove:
         targets = {p[0]: p[2] for p in CALIBRATION_POSES}
         cal = guided_calibration(glove, samples=10, ready=lambda name, text: emu.set_angles(targets[name]))
-        session = Session.create(path, poses, glove.sensor_names if hasattr(glove, "sensor_names")
-                                 else cal.names, repetitions,
+        session = Session.create(path, poses, cal.names, repetitions,
                                  metadata={"synthetic": True,
                                            "source": "SYNTHETIC: foamlab.teleop.VirtualOperator with "
                                                      "foamlab.hardware.CyberGloveEmulator; no person "
@@ -530,7 +529,9 @@ def synthetic_session(path, tendon_names, poses: PoseSet | None = None, repetiti
                                            "operator": {"coupling": operator.coupling,
                                                         "rep_jitter": operator.rep_jitter,
                                                         "noise": operator.noise, "seed": seed},
-                                           "glove_calibration": json.loads(_cal_json(cal))})
+                                           "glove_calibration": {"gain": cal.gain.tolist(),
+                                                                 "offset": cal.offset.tolist(),
+                                                                 "names": list(cal.names)}})
 
         def ready(pose_id, rep, label):
             emu.set_angles(operator.angles(poses.activations[pose_id],
@@ -538,10 +539,6 @@ def synthetic_session(path, tendon_names, poses: PoseSet | None = None, repetiti
 
         collect(session, glove, ready, samples=samples)
     return session
-
-
-def _cal_json(cal):
-    return json.dumps({"gain": cal.gain.tolist(), "offset": cal.offset.tolist(), "names": list(cal.names)})
 
 
 def compare_pose_sets(tendon_names, pose_sets: dict, test_poses: PoseSet, repetitions=5, seed=0):

@@ -91,9 +91,10 @@ class GloveCalibration:
                              f"{self.gain.shape} and {self.offset.shape}")
         if not (np.all(np.isfinite(self.gain)) and np.all(np.isfinite(self.offset))):
             raise ValueError("calibration gains and offsets must be finite numbers")
-        self.names = tuple(self.names) or sensor_names(self.gain.size) \
-            if self.gain.size in (18, 22) else tuple(self.names) or tuple(
-                f"sensor{i}" for i in range(self.gain.size))
+        if not self.names:
+            n = self.gain.size
+            self.names = sensor_names(n) if n in (18, 22) else tuple(f"sensor{i}" for i in range(n))
+        self.names = tuple(self.names)
 
     @property
     def n_sensors(self) -> int:
