@@ -26,6 +26,7 @@ import json
 import os
 import platform
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,7 +37,8 @@ from . import __version__
 from .hand import Hand
 from .material import Material
 
-__all__ = ["Dataset", "sample_activations", "locality_chunks", "generate", "solve_poses", "main"]
+__all__ = ["Dataset", "sample_activations", "locality_chunks", "tendon_groups", "generate", "solve_poses",
+           "main"]
 
 FORMAT = "foamlab-dataset"
 FORMAT_VERSION = 1
@@ -144,11 +146,12 @@ def _hand_digest(hand: Hand) -> str:
 
 
 def _simulator(hand_spec, options):
-    """One Simulator per worker process and configuration (set-up is not free)."""
+    """One Simulator per worker thread and configuration (set-up is not free; a
+    Simulator holds solver state, so threads must not share one)."""
     from .simulator import Simulator
 
     key = (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
-           json.dumps(options, sort_keys=True))
+           json.dumps(options, sort_keys=True), threading.get_ident())
     if key not in _SIMULATORS:
         opts = dict(options)
         if "material" in opts:
@@ -202,54 +205,141 @@ def locality_chunks(activations, chunk_size):
     return chunks
 
 
+def tendon_groups(sim, level=0.25, overlap=0.25):
+    """Which tendons move the same part of the hand, and how much each node belongs
+    to each group.
+
+    From the node Jacobian at the pose with every activation at ``level``:
+    r[node, t] = |dx_node / da_t|. Tendons t and u share a group when their motion
+    fields overlap, sum_n min(r_nt, r_nu) > ``overlap`` min(sum_n r_nt, sum_n r_nu);
+    groups are the connected components. weights[node, G] = |r[node, G]|^2 over the
+    sum for all groups (rows sum to 1). If a tendon is slack at that pose, or the
+    solve fails, all tendons form one group.
+
+    Returns (groups, weights): a list of tendon index arrays and (n_nodes, n_groups).
+
+    Example
+    -------
+    >>> import foamlab
+    >>> groups, weights = tendon_groups(foamlab.Simulator(foamlab.hands.four_finger()))
+    >>> [g.tolist() for g in groups]
+    [[0, 1, 8, 9], [2, 3], [4, 5], [6, 7]]
+    """
+    n_t = sim.hand.n_tendons
+    one = [np.arange(n_t)], np.ones((sim.n_nodes, 1))
+    res = sim.solve(np.full(n_t, float(level)))
+    if not res.converged or np.any(res.tendon_tensions <= 0):
+        return one
+    r = np.linalg.norm(sim.node_jacobian(res).reshape(sim.n_nodes, 3, n_t), axis=1)
+    total = r.sum(axis=0)
+    label = np.arange(n_t)
+    for t in range(n_t):
+        for u in range(t + 1, n_t):
+            if np.minimum(r[:, t], r[:, u]).sum() > overlap * min(total[t], total[u]):
+                label[label == label[u]] = label[t]
+    groups = [np.nonzero(label == g)[0] for g in np.unique(label)]
+    weights = np.stack([(r[:, g] ** 2).sum(axis=1) for g in groups], axis=1)
+    weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
+    return groups, weights
+
+
 class _Reservoir:
-    """Equilibria this worker has solved (at most ``size``, kept by random
-    replacement): the warm start for a new pose is the nearest of them in activation
-    space. The more a worker has solved, the closer that neighbour is."""
+    """The latest equilibria this worker has solved (node positions in float32, at
+    most ``size``, the oldest dropped first), and the warm-start guess built from
+    them.
 
-    def __init__(self, size, seed=0):
-        self.size, self.rng = size, np.random.default_rng(seed)
-        self.states, self.keys, self._tree = [], np.zeros((0, 0)), None
+    The guess is a patchwork: each group of tendons that moves one part of the hand
+    (:func:`tendon_groups`: a finger, on the four-finger hand) takes that part's
+    shape from the equilibria whose activations *of that group* are nearest (a
+    local linear fit through them), blended by the nodes' weights. The fingers
+    interact only weakly through the palm, and neighbours in a group's 2 to 4
+    dimensions are far closer than in all 10: on 3,000 poses, 0.001-0.03 away
+    instead of 0.14. On the four-finger hand a warm-started solve took 31 ms from
+    the nearest equilibrium (4.6 factorisations), 23 ms from the patchwork of
+    nearest ones and 15 ms from the patchwork of local fits (1.6). Chunks are k-d
+    cells handed out depth first, so the recent equilibria are also the nearby
+    ones.
+    """
 
-    def nearest(self, a):
-        if not self.states:
-            return None, np.inf
-        if self._tree is None:
-            from scipy.spatial import cKDTree
+    #: node positions kept are capped at this many bytes per worker
+    MAX_BYTES = 256 * 2 ** 20
 
-            self._tree = cKDTree(self.keys)
-        d, k = self._tree.query(a)
-        return self.states[k], d
+    def __init__(self, size, groups, weights):
+        self.groups, self.weights = groups, weights
+        n_nodes = weights.shape[0]
+        self.size = int(max(0, min(size, self.MAX_BYTES // (12 * n_nodes))))
+        self.count, self._next = 0, 0
+        self.keys = np.zeros((self.size, sum(len(g) for g in groups)))
+        self.X = np.zeros((self.size, n_nodes, 3), np.float32)
+        self._indicator = np.zeros((self.keys.shape[1], len(groups)))
+        for j, g in enumerate(groups):
+            self._indicator[g, j] = 1.0
 
     def add(self, res):
         if not res.converged or not self.size:
             return
-        if len(self.states) < self.size:
-            self.states.append(res)
-            self.keys = np.vstack([self.keys.reshape(-1, res.activations.size), res.activations])
-        else:
-            k = int(self.rng.integers(self.size))
-            self.states[k] = res
-            self.keys[k] = res.activations
-        self._tree = None
+        slot = self._next
+        self.keys[slot], self.X[slot] = res.activations, res.x
+        self._next = (slot + 1) % self.size
+        self.count = min(self.count + 1, self.size)
+
+    def guess(self, a):
+        """(positions, largest per-group distance to the nearest kept pose), or
+        (None, inf) when nothing is kept yet."""
+        if not self.count:
+            return None, np.inf
+        d2 = ((self.keys[:self.count] - a) ** 2) @ self._indicator   # (count, n_groups)
+        x = np.zeros(self.X.shape[1:])
+        farthest = 0.0
+        for j, g in enumerate(self.groups):
+            idx, hat = _local_linear_weights(self.keys[:self.count, g] - a[g], d2[:, j])
+            farthest = max(farthest, float(np.sqrt(d2[idx, j].min())))
+            part = np.tensordot(hat, self.X[idx], axes=1) if idx.size > 1 else self.X[idx[0]]
+            x += self.weights[:, j:j + 1] * part
+        return x, farthest
+
+
+def _local_linear_weights(offsets, d2, ridge=1e-6):
+    """Indices of the nearest kept poses and the weights that give a local linear
+    fit's value at offset 0: x(a) ~ c + B (a_k - a) fitted to them by Gaussian-
+    weighted least squares, c = sum_k hat_k x_k. Linear rather than nearest: on the
+    four-finger hand it cut a warm-started solve from 23 ms to 15 ms (3,000 poses
+    kept). Too few poses, or an exact match, give the nearest alone."""
+    dim = offsets.shape[1]
+    k = max(6, 2 * dim + 2)
+    if len(d2) <= k:
+        return np.array([int(np.argmin(d2))]), np.ones(1)
+    idx = np.argpartition(d2, k)[:k]
+    dist = np.sqrt(d2[idx])
+    if dist.max() <= 0.0 or dist.min() <= 1e-12:
+        return idx[[int(np.argmin(dist))]], np.ones(1)
+    w = np.exp(-2.0 * (dist / dist.max()) ** 2)
+    D = np.hstack([np.ones((k, 1)), offsets[idx]])
+    G = D.T @ (D * w[:, None]) + ridge * np.eye(dim + 1)
+    hat = np.linalg.solve(G, D.T * w)[0]          # first row of G^-1 D^T W
+    return idx, hat
 
 
 _RESERVOIRS: dict = {}
 
 
-def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size=2000):
+def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size=20000):
     """Solve a batch of poses (in a worker). Returns a dict of arrays in input order.
 
-    Poses are visited in nearest-neighbour order. Each starts from the nearest
-    equilibrium this worker has already solved (the previous pose, or one from an
-    earlier chunk, up to ``reservoir_size`` kept), with load continuation from that
-    neighbour's activations if needed; from rest when none is within ``warm_radius``
-    (Euclidean, in activation space). A failed warm start is retried from rest.
+    Poses are visited in nearest-neighbour order. Each starts from the patchwork
+    guess of :class:`_Reservoir` (every part of the hand from the equilibrium
+    nearest in its own tendons' activations, among the last ``reservoir_size`` this
+    worker solved) when no part's neighbour is farther than ``warm_radius``
+    (Euclidean, in activation space); if that fails, from the previous pose's
+    equilibrium, with load continuation from its activations if needed; and if that
+    fails too, from rest.
     """
     sim = _simulator(hand_spec, options)
     key = (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
-           json.dumps(options, sort_keys=True))
-    reservoir = _RESERVOIRS.setdefault(key, _Reservoir(reservoir_size))
+           json.dumps(options, sort_keys=True), threading.get_ident())
+    if key not in _RESERVOIRS:
+        _RESERVOIRS[key] = _Reservoir(reservoir_size, *tendon_groups(sim))
+    reservoir = _RESERVOIRS[key]
     n = len(activations)
     tips = np.zeros((n, 3 * sim.hand.n_fingers))
     converged = np.zeros(n, bool)
@@ -258,18 +348,34 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
     prev = None
     for i in _chain_order(activations):
         a = activations[i]
-        start, dist = reservoir.nearest(a)
-        if prev is not None and prev.converged and np.linalg.norm(a - prev.activations) <= dist:
-            start, dist = prev, np.linalg.norm(a - prev.activations)
-        warm = start is not None and dist <= warm_radius
-        res = sim.solve(a, x0=start if warm else None)
-        if not res.converged and warm:                 # a cold start may still work
-            res = sim.solve(a)
+        res, spent = _solve_warm(sim, a, reservoir, prev, warm_radius)
         tips[i], converged[i] = res.fingertips.ravel(), res.converged
-        iterations[i], residual[i] = res.iterations, res.residual
+        iterations[i], residual[i] = spent + res.iterations, res.residual
         reservoir.add(res)
         prev = res
     return {"fingertips": tips, "converged": converged, "iterations": iterations, "residual": residual}
+
+
+def _solve_warm(sim, a, reservoir, prev, warm_radius):
+    """Guess, then previous equilibrium, then rest; returns (result, iterations spent
+    on failed tries)."""
+    spent = 0
+    guess, dist = reservoir.guess(a)
+    if guess is not None and dist <= warm_radius:
+        try:
+            res = sim.solve(a, x0=guess, continuation=False)
+            if res.converged:
+                return res, spent
+            spent += res.iterations
+        except ValueError:            # the blend inverted an element
+            pass
+    if prev is not None and prev.converged and np.linalg.norm(a - prev.activations) <= warm_radius:
+        res = sim.solve(a, x0=prev)
+        if res.converged:
+            return res, spent
+        spent += res.iterations
+    res = sim.solve(a)
+    return res, spent
 
 
 # ----------------------------------------------------------------------- generation
@@ -387,9 +493,17 @@ def _run(todo, chunks, A, hand_spec, options, warm_radius, n_workers, scheduler)
         # one BLAS thread per worker process: the workers already use every core
         saved = {k: os.environ.get(k) for k in _BLAS_THREAD_VARS}
         os.environ.update({k: "1" for k in _BLAS_THREAD_VARS})
+        # Dask's nannies set MALLOC_TRIM_THRESHOLD_=65536, which makes glibc return
+        # every freed buffer over 64 KiB to the OS: the solver's per-step arrays then
+        # cost page faults, ~10 % of the run (measured). Leave glibc's default.
+        import dask
+
+        spawn_env = {k: v for k, v in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+                     if k != "MALLOC_TRIM_THRESHOLD_"}
         try:
-            cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+            with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+                cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -404,13 +518,35 @@ def _run(todo, chunks, A, hand_spec, options, warm_radius, n_workers, scheduler)
     else:
         client = scheduler
     try:
-        futures = {client.submit(solve_poses, hand_spec, options, A[chunks[k]], warm_radius,
-                                 key=f"foamlab-chunk-{k}-{id(A)}", pure=False): k for k in todo}
+        futures = {}
+        for k, worker in _assign_blocks(todo, client):
+            futures[client.submit(solve_poses, hand_spec, options, A[chunks[k]], warm_radius,
+                                  key=f"foamlab-chunk-{k}-{id(A)}", pure=False,
+                                  workers=worker, allow_other_workers=worker is not None)] = k
         for fut in as_completed(futures):
             yield futures[fut], fut.result()
     finally:
         for obj in own:
             obj.close()
+
+
+def _assign_blocks(todo, client):
+    """(chunk, preferred worker) pairs: each worker thread gets one contiguous block
+    of the depth-first chunk order, i.e. one region of activation space, so its
+    kept equilibria are as dense there as one worker's would be everywhere
+    (round-robin would halve that density with two workers). The preference is
+    loose: Dask still moves tasks to a worker that runs dry."""
+    slots = [addr for addr, info in sorted(client.scheduler_info()["workers"].items())
+             for _ in range(max(1, int(info.get("nthreads", 1))))]
+    if not slots:
+        return [(k, None) for k in todo]
+    blocks = np.array_split(np.asarray(todo), len(slots))
+    order = []        # interleaved, so every worker starts at the head of its own block
+    for i in range(max(len(block) for block in blocks)):
+        for block, slot in zip(blocks, slots):
+            if i < len(block):
+                order.append((int(block[i]), slot))
+    return order
 
 
 def _load_parts(parts: Path, manifest: dict, n_chunks: int) -> dict:

@@ -299,6 +299,7 @@ class Simulator:
         self._factor = _FACTORS[self.linear_solver](self._pattern)
         self._spare = _FACTORS[self.linear_solver](self._pattern)
         self._factor_valid = False   # does self._factor hold a recent positive definite Hessian?
+        self._factor_owner = None    # the SolveResult whose solve left self._factor
         self._memory = None          # quasi-Newton curvature pairs on top of self._factor
         self._tau = 1e-4             # last diagonal shift that made the Hessian PD
 
@@ -400,7 +401,7 @@ class Simulator:
 
     # ------------------------------------------------------------------ solving
     def solve(self, activations, x0=None, forces=None, *, strict: bool | None = None,
-              max_iter: int | None = None) -> SolveResult:
+              max_iter: int | None = None, continuation: bool = True) -> SolveResult:
         """Static equilibrium for tendon activations (contraction levels) in [0, 1].
 
         Parameters
@@ -411,6 +412,9 @@ class Simulator:
         forces : optional (n_nodes, 3) external nodal forces in N.
         strict : raise SolverError if not converged (default: the simulator's setting).
         max_iter : iterations per continuation stage (default: the simulator's setting).
+        continuation : fall back to load continuation if Newton alone fails (turn it
+            off for a guessed ``x0`` that is not an equilibrium of any activations:
+            the caller then retries from a real one).
 
         Newton's method with the exact Hessian and a backtracking Armijo line search
         on the energy that also rejects element inversion (J <= 0). Where the exact
@@ -443,6 +447,8 @@ class Simulator:
         if isinstance(x0, SolveResult):
             start_a, start_f = x0.activations, x0.forces
             x_start = x0.x
+            if x0 is not self._factor_owner and x0.converged:
+                self._factor_at(x0)
         elif x0 is None:
             x_start = self.rest
             # a cold start owes nothing to earlier solves (reproducible in any order)
@@ -456,7 +462,7 @@ class Simulator:
         x, stats = self._newton(x_start, a, loads, max_iter, allow_reuse=x0 is not None)
         stages = 1
         n_stages = 2
-        while not stats["converged"] and n_stages <= 64:
+        while continuation and not stats["converged"] and n_stages <= 64:
             # Load continuation: walk from the start state's loads to the target.
             start_loads = self._loads(start_f)
             xs, total = x_start.copy(), dict(stats)
@@ -482,11 +488,23 @@ class Simulator:
         if not stats["converged"] and stages > 1:
             x = xs
         res = self._result(x, a, f, stats, stages, time.perf_counter() - t0)
+        self._factor_owner = res if res.converged and self._factor_valid else None
         if strict and not res.converged:
             raise SolverError(f"equilibrium solve did not converge: {res.message} "
                               f"(residual {res.residual:.3e} N > force_tol {self.force_tol:.1e} N "
                               f"after {res.iterations} iterations)")
         return res
+
+    def _factor_at(self, res: SolveResult):
+        """Factor the Hessian at an equilibrium we warm-start from, unless the factor
+        held is already its own: the first step from it is then the exact
+        implicit-function predictor. Measured on the four-finger hand, warm starts
+        0.16 away in activation space: 37 ms per solve with the start's own factor,
+        52 ms with a neighbour's (the priming costs ~3 ms of that)."""
+        E, g = self._evaluate(res.x, res.activations, self._loads(res.forces), want_hess=True)
+        self._memory = None
+        if g is None or not self._try_factorize():
+            self._factor_valid = False
 
     def _result(self, x, a, f, stats, stages, seconds):
         lengths = self.tendon_lengths(x)
@@ -671,9 +689,7 @@ class Simulator:
     def fingertip_jacobian(self, res: SolveResult) -> np.ndarray:
         """d(fingertips)/d(activations) at an equilibrium, (3 n_fingers, n_tendons) in m.
 
-        Implicit function theorem: at equilibrium g(x, a) = 0, so
-        H dx/da = -dg/da with dg/da_t = k_t l0_t dl_t/dx for a taut tendon (zero for
-        a slack one). One factorisation of H, one solve per tendon.
+        The fingertip rows of :meth:`node_jacobian`.
 
         Example
         -------
@@ -683,16 +699,33 @@ class Simulator:
         >>> J.shape
         (12, 10)
         """
+        return np.asarray(self._tip_op @ self.node_jacobian(res))
+
+    def node_jacobian(self, res: SolveResult) -> np.ndarray:
+        """d(node positions)/d(activations) at an equilibrium, (3 n_nodes, n_tendons) in m.
+
+        Implicit function theorem: at equilibrium g(x, a) = 0, so
+        H dx/da = -dg/da with dg/da_t = k_t l0_t dl_t/dx for a taut tendon (zero for
+        a slack one). One factorisation of H, one solve per tendon.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> sim.node_jacobian(sim.solve(np.full(10, 0.2))).shape
+        (3003, 10)
+        """
         if not isinstance(res, SolveResult):
-            raise ValueError("fingertip_jacobian needs a SolveResult from Simulator.solve")
+            raise ValueError("the Jacobians need a SolveResult from Simulator.solve")
         if not res.converged:
-            raise ValueError("fingertip_jacobian needs a converged equilibrium "
+            raise ValueError("the Jacobians need a converged equilibrium "
                              f"(this result: {res.message})")
         x, a = res.x, res.activations
         _, g = self._evaluate(x, a, self._loads(res.forces), want_hess=True)
         if not self._try_factorize():
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
+        self._memory, self._factor_owner = None, res
         lc = self.rest_lengths * (1.0 - a)
         lengths = self.tendon_lengths(x)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
@@ -709,8 +742,7 @@ class Simulator:
             col = np.zeros((self.n_nodes, 3))
             np.add.at(col, path, dl)
             rhs[:, t] = -self.tendon_stiffness * self.rest_lengths[t] * col.ravel()
-        dx = self._factor.solve(rhs) if rhs.shape[1] else rhs
-        return np.asarray(self._tip_op @ dx)
+        return self._factor.solve(rhs) if rhs.shape[1] else rhs
 
     # ------------------------------------------------------------ input checks
     def _check_activations(self, activations) -> np.ndarray:

@@ -135,3 +135,77 @@ def test_locality_chunks_partition_the_samples_into_nearby_cells():
     random_chunks = np.array_split(np.arange(len(A)), len(chunks))
     assert np.median([chain_step(c) for c in chunks[:4]]) < \
         0.9 * np.median([chain_step(c) for c in random_chunks[:4]])
+
+
+def test_tendon_groups_find_the_fingers(four_finger_sim):
+    groups, weights = datasets.tendon_groups(four_finger_sim)
+    names = four_finger_sim.hand.tendon_names
+    assert sorted({names[t].split("_")[0] for t in g}.pop() for g in groups) == \
+        ["finger1", "finger2", "finger3", "finger4"]
+    assert all(len({names[t].split("_")[0] for t in g}) == 1 for g in groups)
+    np.testing.assert_allclose(weights.sum(axis=1), 1.0)
+    # a fingertip node belongs to its own finger's group
+    for f, idx in enumerate(four_finger_sim.hand.fingertips.values()):
+        assert weights[idx].argmax(axis=1).tolist() == [f] * len(idx)
+
+
+def test_tendon_groups_fall_back_to_one_group_when_a_tendon_is_slack(four_finger_sim):
+    groups, weights = datasets.tendon_groups(four_finger_sim, level=0.0)   # every tendon slack
+    assert len(groups) == 1 and groups[0].tolist() == list(range(10)) and weights.shape == (1001, 1)
+
+
+def test_patchwork_guess_rebuilds_a_stored_pose_and_mixes_parts(four_finger_sim):
+    sim = four_finger_sim
+    groups, weights = datasets.tendon_groups(sim)
+    res = datasets._Reservoir(10, groups, weights)
+    assert res.guess(np.zeros(10)) == (None, np.inf)
+    A = sample_activations(2, 10, high=0.4, seed=8)
+    sols = [sim.solve(a) for a in A]
+    for s in sols:
+        res.add(s)
+    guess, dist = res.guess(A[0])
+    assert dist == 0.0
+    np.testing.assert_allclose(guess, sols[0].x, atol=1e-6)       # float32 storage
+    # finger 2 from the second pose, the rest from the first
+    mixed = A[0].copy()
+    mixed[groups[1]] = A[1][groups[1]]
+    guess, _ = res.guess(mixed)
+    tip2 = list(sim.hand.fingertips.values())[1]
+    tip1 = list(sim.hand.fingertips.values())[0]
+    apart = np.abs(sols[1].x - sols[0].x)
+    assert np.all(np.abs(guess[tip2] - sols[1].x[tip2]) <= 0.01 * apart[tip2] + 1e-6)
+    assert np.all(np.abs(guess[tip1] - sols[0].x[tip1]) <= 0.01 * apart[tip1] + 1e-6)
+
+
+def test_patchwork_warm_starts_reach_the_cold_start_equilibria(four_finger_sim):
+    ds = generate("four_finger", 40, seed=9, high=0.5, chunk_size=40, progress=False)
+    assert ds.converged.all()
+    for i in (5, 17, 33):
+        cold = four_finger_sim.solve(ds.activations[i])
+        np.testing.assert_allclose(ds.fingertips[i], cold.fingertips.ravel(), atol=1e-6)
+
+
+def test_local_linear_weights_reproduce_a_linear_field_and_fall_back_to_nearest():
+    rng = np.random.default_rng(0)
+    offsets = rng.normal(size=(50, 4)) * 0.05
+    values = 3.0 + offsets @ np.array([1.0, -2.0, 0.5, 4.0])
+    idx, hat = datasets._local_linear_weights(offsets, (offsets ** 2).sum(axis=1))
+    assert len(idx) == 10 and abs(hat @ values[idx] - 3.0) < 1e-4
+    few = offsets[:5]
+    idx, hat = datasets._local_linear_weights(few, (few ** 2).sum(axis=1))
+    assert idx.tolist() == [int(np.argmin((few ** 2).sum(axis=1)))] and hat.tolist() == [1.0]
+
+
+def test_each_dask_worker_gets_one_region_of_activation_space():
+    class FakeClient:
+        def scheduler_info(self):
+            return {"workers": {"tcp://b": {"nthreads": 1}, "tcp://a": {"nthreads": 2}}}
+
+    order = datasets._assign_blocks(list(range(9)), FakeClient())
+    assert sorted(k for k, _ in order) == list(range(9))
+    assert [w for _, w in order[:3]] == ["tcp://a", "tcp://a", "tcp://b"]     # heads first
+    by_slot = {}
+    for k, w in order:
+        by_slot.setdefault(w, []).append(k)
+    assert by_slot["tcp://b"] == [6, 7, 8]           # a contiguous block of the chunk order
+    assert sorted(by_slot["tcp://a"]) == list(range(6))
