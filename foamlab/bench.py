@@ -11,7 +11,9 @@ iteration, no reuse of anything), the median time of
 - a solve from rest to random activations in [0, 0.5], and
 - a warm-started slider step (one tendon changes by 0.05),
 
-with Newton iterations and the speed-up, plus where one Newton iteration's time goes.
+with Newton iterations and the speed-up, plus where one Newton iteration's time goes,
+and the rate of dataset generation in this process (one worker; its warm starts get
+better as the poses it has solved get denser, so small runs understate it).
 """
 from __future__ import annotations
 
@@ -118,7 +120,8 @@ def _time_breakdown(sim, a, repeats=20):
     }
 
 
-def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver="cholmod"):
+def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver="cholmod",
+                  n_dataset=2000):
     """Run the benchmark and return its figures as a dict (times in ms)."""
     hand = hands.four_finger()
     sim = Simulator(hand, linear_solver=linear_solver)
@@ -174,7 +177,22 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
     out["speedup_solve_from_rest"] = out["baseline_solve_from_rest_ms"] / out["solve_from_rest_ms"]
     out["speedup_slider_step"] = out["baseline_slider_step_ms"] / out["slider_step_ms"]
     out["one_iteration"] = _time_breakdown(sim, targets[0])
+    if n_dataset:
+        out.update(_dataset_rate(n_dataset, seed, linear_solver))
     return out
+
+
+def _dataset_rate(n, seed, linear_solver):
+    from . import datasets
+
+    datasets._RESERVOIRS.clear()            # start empty, as a fresh worker does
+    t0 = time.perf_counter()
+    ds = datasets.generate("four_finger", n, seed=seed, high=0.5, progress=False,
+                           simulator_options={"linear_solver": linear_solver})
+    seconds = time.perf_counter() - t0
+    return {"dataset_poses": n, "dataset_poses_per_second": n / seconds,
+            "dataset_iterations_per_pose": float(ds.iterations.mean()),
+            "dataset_unconverged": ds.n_unconverged}
 
 
 def main(argv=None):
@@ -185,12 +203,15 @@ def main(argv=None):
     parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--linear-solver", default="cholmod", choices=["cholmod", "qdldl"])
+    parser.add_argument("--dataset", type=int, default=2000,
+                        help="poses of dataset generation to time (0: skip)")
     parser.add_argument("--quick", action="store_true", help="a few of each, for a smoke test")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
     if args.quick:
-        args.solves, args.steps, args.baseline = 3, 5, 1
-    r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver)
+        args.solves, args.steps, args.baseline, args.dataset = 3, 5, 1, min(args.dataset, 60)
+    r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver,
+                      args.dataset)
     print(f"foamlab.bench  {r['hand']}  ({r['machine']}, linear solver {r['linear_solver']})")
     print(f"{'':30s}{'foamlab':>12s}{'baseline':>12s}{'speed-up':>10s}")
     print(f"{'solve from rest, median':30s}{r['solve_from_rest_ms']:10.1f}ms{r['baseline_solve_from_rest_ms']:10.1f}ms"
@@ -206,6 +227,10 @@ def main(argv=None):
     print("one Newton iteration, where the time goes:")
     for k, v in r["one_iteration"].items():
         print(f"  {k:32s}{v:8.2f} ms")
+    if args.dataset:
+        print(f"dataset generation, {r['dataset_poses']} poses in [0, 0.5], this process: "
+              f"{r['dataset_poses_per_second']:.1f} poses/s, {r['dataset_iterations_per_pose']:.1f} "
+              f"iterations per pose, {r['dataset_unconverged']} unconverged")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(r, f, indent=1)

@@ -9,6 +9,11 @@ converged flag, iterations and residual of every pose, with metadata. It
   scheduler address: the samples depend only on the seed, and the solved fingertips
   agree to the solver's tolerance (~0.1 um) however the work is split, since warm
   starts come from whichever equilibria a worker has already solved;
+- warm-starts every pose from a patchwork guess: each finger (each group of tendons
+  that moves one part of the hand, :func:`tendon_groups`) from a local linear fit
+  through the solved poses nearest in that finger's own activations; Newton then
+  solves the pose to the full tolerance, so the guess changes the time, not the
+  answer;
 - writes finished chunks to ``OUT.parts/`` as it goes, so an interrupted run resumes
   where it stopped and loses nothing;
 - never skips a pose silently: unconverged poses are kept, flagged and counted.

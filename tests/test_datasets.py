@@ -209,3 +209,11 @@ def test_each_dask_worker_gets_one_region_of_activation_space():
         by_slot.setdefault(w, []).append(k)
     assert by_slot["tcp://b"] == [6, 7, 8]           # a contiguous block of the chunk order
     assert sorted(by_slot["tcp://a"]) == list(range(6))
+
+
+def test_benchmark_times_dataset_generation():
+    from foamlab import bench
+
+    r = bench._dataset_rate(6, seed=0, linear_solver="cholmod")
+    assert r["dataset_poses"] == 6 and r["dataset_poses_per_second"] > 0
+    assert r["dataset_unconverged"] == 0 and r["dataset_iterations_per_pose"] > 0

@@ -189,6 +189,39 @@ def test_warm_start_agrees_with_cold_start(four_finger_sim):
     np.testing.assert_allclose(warm_x.fingertips, cold_b.fingertips, atol=1e-6)
 
 
+def test_a_warm_start_from_an_older_result_uses_its_own_factorisation(four_finger_sim):
+    sim = four_finger_sim
+    a = np.linspace(0.05, 0.4, 10)
+    older = sim.solve(a)
+    sim.solve(a[::-1].copy())                # now the held factorisation is another pose's
+    b = a + 0.03
+    warm = sim.solve(b, x0=older)
+    # primed at `older`, the first step is the implicit-function predictor: a small
+    # change converges with few factorisations, to the cold-start answer
+    assert warm.converged and warm.factorizations <= 1     # a stale factor needs ~3
+    np.testing.assert_allclose(warm.fingertips, sim.solve(b).fingertips, atol=1e-6)
+
+
+def test_continuation_can_be_switched_off(four_finger_sim):
+    a = np.full(10, 0.4)
+    res = four_finger_sim.solve(a, max_iter=2, continuation=False)
+    assert not res.converged and res.continuation_stages == 1 and res.iterations <= 2
+    assert four_finger_sim.solve(a, max_iter=2).continuation_stages > 1
+
+
+def test_node_jacobian_holds_the_fingertip_rows(four_finger_sim):
+    sim = four_finger_sim
+    res = sim.solve(np.full(10, 0.2))
+    N = sim.node_jacobian(res)
+    assert N.shape == (3 * sim.n_nodes, 10)
+    tips = list(sim.hand.fingertips.values())
+    rows = np.concatenate([(3 * idx[:, None] + np.arange(3)).ravel() for idx in tips[:1]])
+    np.testing.assert_allclose(N[rows].reshape(len(tips[0]), 3, 10).mean(axis=0),
+                               sim.fingertip_jacobian(res)[:3], rtol=1e-9, atol=1e-12)
+    with pytest.raises(ValueError, match="converged"):
+        sim.node_jacobian(sim.solve(np.full(10, 0.4), max_iter=1, continuation=False))
+
+
 def test_external_force_moves_the_fingertip(four_finger_sim):
     sim = four_finger_sim
     hand = sim.hand
