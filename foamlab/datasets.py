@@ -7,8 +7,9 @@ converged flag, iterations and residual of every pose, with metadata. It
 
 - runs in-process, on a local Dask cluster (``n_workers`` > 1), or on any Dask
   scheduler address: the samples depend only on the seed, and the solved fingertips
-  agree to the solver's tolerance (~0.1 um) however the work is split, since warm
-  starts come from whichever equilibria a worker has already solved;
+  agree to the solver's tolerance (~0.1 um) however the work is split, wherever a
+  pose has one equilibrium (checked on 100,000 poses over [0, 0.5]; over [0, 1] some
+  poses have several, and which one is reached depends on the start);
 - warm-starts every pose from a patchwork guess: each finger (each group of tendons
   that moves one part of the hand, :func:`tendon_groups`) from a local linear fit
   through the solved poses nearest in that finger's own activations; Newton then
@@ -49,6 +50,10 @@ FORMAT = "foamlab-dataset"
 FORMAT_VERSION = 1
 ARRAYS = ("activations", "fingertips", "converged", "iterations", "residual")
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+#: recorded in every dataset: where a pose can have more than one equilibrium (large
+#: contractions), which one a solve reaches depends on where it starts
+WARM_STARTS = ("patchwork of per-finger local linear fits over the worker's latest equilibria, "
+               "then the previous pose, then rest (foamlab.datasets._solve_warm)")
 
 
 def sample_activations(n: int, n_tendons: int, low=0.0, high=1.0, seed=0) -> np.ndarray:
@@ -288,20 +293,32 @@ class _Reservoir:
         self._next = (slot + 1) % self.size
         self.count = min(self.count + 1, self.size)
 
-    def guess(self, a):
-        """(positions, largest per-group distance to the nearest kept pose), or
-        (None, inf) when nothing is kept yet."""
+    def guesses(self, a, radius=np.inf):
+        """Candidate start positions for activations ``a``, best first: the patchwork
+        of local linear fits, the patchwork of nearest poses (a linear fit can
+        extrapolate into an inverted element where the foam is crushed, at large
+        contractions), and the nearest pose in all activations (a real equilibrium,
+        so never inverted). Yields nothing when nothing is kept yet, or when some
+        group's nearest pose is farther than ``radius`` in its activations."""
         if not self.count:
-            return None, np.inf
-        d2 = ((self.keys[:self.count] - a) ** 2) @ self._indicator   # (count, n_groups)
-        x = np.zeros(self.X.shape[1:])
-        farthest = 0.0
+            return
+        keys, X = self.keys[:self.count], self.X[:self.count]
+        d2 = ((keys - a) ** 2) @ self._indicator                   # (count, n_groups)
+        if np.sqrt(d2.min(axis=0).max()) > radius:
+            return
+        fitted, nearest = np.zeros(X.shape[1:]), np.zeros(X.shape[1:])
         for j, g in enumerate(self.groups):
-            idx, hat = _local_linear_weights(self.keys[:self.count, g] - a[g], d2[:, j])
-            farthest = max(farthest, float(np.sqrt(d2[idx, j].min())))
-            part = np.tensordot(hat, self.X[idx], axes=1) if idx.size > 1 else self.X[idx[0]]
-            x += self.weights[:, j:j + 1] * part
-        return x, farthest
+            idx, hat = _local_linear_weights(keys[:, g] - a[g], d2[:, j])
+            part = np.tensordot(hat, X[idx], axes=1) if idx.size > 1 else X[idx[0]]
+            fitted += self.weights[:, j:j + 1] * part
+            nearest += self.weights[:, j:j + 1] * X[int(np.argmin(d2[:, j]))]
+        yield fitted
+        yield nearest
+        yield X[int(np.argmin(d2.sum(axis=1)))].astype(float)
+
+    def guess(self, a, radius=np.inf):
+        """The first of :meth:`guesses`, or None."""
+        return next(self.guesses(a, radius), None)
 
 
 def _local_linear_weights(offsets, d2, ridge=1e-6):
@@ -331,8 +348,8 @@ _RESERVOIRS: dict = {}
 def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size=20000):
     """Solve a batch of poses (in a worker). Returns a dict of arrays in input order.
 
-    Poses are visited in nearest-neighbour order. Each starts from the patchwork
-    guess of :class:`_Reservoir` (every part of the hand from the equilibrium
+    Poses are visited in nearest-neighbour order. Each starts from the first valid
+    guess of :class:`_Reservoir` (every part of the hand from the equilibria
     nearest in its own tendons' activations, among the last ``reservoir_size`` this
     worker solved) when no part's neighbour is farther than ``warm_radius``
     (Euclidean, in activation space); if that fails, from the previous pose's
@@ -362,18 +379,20 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
 
 
 def _solve_warm(sim, a, reservoir, prev, warm_radius):
-    """Guess, then previous equilibrium, then rest; returns (result, iterations spent
-    on failed tries)."""
+    """The first valid guess (no inverted element), then the previous equilibrium,
+    then rest; returns (result, iterations spent on failed tries). Measured on 600
+    poses in [0, 1]: the fitted patchwork inverts an element for 3 of 4, the nearest
+    patchwork then works for 9 of 10 of those, and this order doubled the rate."""
     spent = 0
-    guess, dist = reservoir.guess(a)
-    if guess is not None and dist <= warm_radius:
-        try:
-            res = sim.solve(a, x0=guess, continuation=False)
-            if res.converged:
-                return res, spent
-            spent += res.iterations
-        except ValueError:            # the blend inverted an element
-            pass
+    loads = sim._loads(None)
+    for guess in reservoir.guesses(a, warm_radius):
+        if not np.isfinite(sim._energy(guess, a, loads)):
+            continue
+        res = sim.solve(a, x0=guess, continuation=False)
+        if res.converged:
+            return res, spent
+        spent += res.iterations
+        break
     if prev is not None and prev.converged and np.linalg.norm(a - prev.activations) <= warm_radius:
         res = sim.solve(a, x0=prev)
         if res.converged:
@@ -608,6 +627,7 @@ def _assemble(A, chunks, results, manifest, seconds, solved, n_workers, schedule
         "workers": "scheduler" if scheduler is not None else int(n_workers),
         "seconds_this_run": round(seconds, 3),
         "poses_solved_this_run": int(solved_poses), "chunk_size": manifest["chunk_size"],
+        "warm_starts": WARM_STARTS,
     })
     if solved_poses and seconds > 0:
         meta["poses_per_second"] = solved_poses / seconds

@@ -158,18 +158,19 @@ def test_patchwork_guess_rebuilds_a_stored_pose_and_mixes_parts(four_finger_sim)
     sim = four_finger_sim
     groups, weights = datasets.tendon_groups(sim)
     res = datasets._Reservoir(10, groups, weights)
-    assert res.guess(np.zeros(10)) == (None, np.inf)
+    assert res.guess(np.zeros(10)) is None
     A = sample_activations(2, 10, high=0.4, seed=8)
     sols = [sim.solve(a) for a in A]
     for s in sols:
         res.add(s)
-    guess, dist = res.guess(A[0])
-    assert dist == 0.0
+    guess = res.guess(A[0])
+    assert res.guess(A[0] + 0.3, radius=0.2) is None            # no part close enough
+    assert len(list(res.guesses(A[0]))) == 3                      # fitted, nearest, whole pose
     np.testing.assert_allclose(guess, sols[0].x, atol=1e-6)       # float32 storage
     # finger 2 from the second pose, the rest from the first
     mixed = A[0].copy()
     mixed[groups[1]] = A[1][groups[1]]
-    guess, _ = res.guess(mixed)
+    guess = res.guess(mixed)
     tip2 = list(sim.hand.fingertips.values())[1]
     tip1 = list(sim.hand.fingertips.values())[0]
     apart = np.abs(sols[1].x - sols[0].x)
@@ -217,3 +218,18 @@ def test_benchmark_times_dataset_generation():
     r = bench._dataset_rate(6, seed=0, linear_solver="cholmod")
     assert r["dataset_poses"] == 6 and r["dataset_poses_per_second"] > 0
     assert r["dataset_unconverged"] == 0 and r["dataset_iterations_per_pose"] > 0
+
+
+def test_an_inverted_guess_is_skipped_for_the_next_one(four_finger_sim):
+    sim = four_finger_sim
+    a = np.full(10, 0.2)
+    good = sim.solve(a - 0.02)
+
+    class Guesses:
+        def guesses(self, a, radius):
+            yield np.zeros((sim.n_nodes, 3))          # every element collapsed
+            yield good.x
+
+    res, spent = datasets._solve_warm(sim, a, Guesses(), None, 1.0)
+    assert res.converged and spent == 0
+    np.testing.assert_allclose(res.fingertips, sim.solve(a).fingertips, atol=1e-6)
