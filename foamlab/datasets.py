@@ -306,13 +306,15 @@ class _Reservoir:
         d2 = ((keys - a) ** 2) @ self._indicator                   # (count, n_groups)
         if np.sqrt(d2.min(axis=0).max()) > radius:
             return
-        fitted, nearest = np.zeros(X.shape[1:]), np.zeros(X.shape[1:])
+        fitted = np.zeros(X.shape[1:])
         for j, g in enumerate(self.groups):
             idx, hat = _local_linear_weights(keys[:, g] - a[g], d2[:, j])
             part = np.tensordot(hat, X[idx], axes=1) if idx.size > 1 else X[idx[0]]
             fitted += self.weights[:, j:j + 1] * part
-            nearest += self.weights[:, j:j + 1] * X[int(np.argmin(d2[:, j]))]
         yield fitted
+        nearest = np.zeros(X.shape[1:])
+        for j in range(len(self.groups)):
+            nearest += self.weights[:, j:j + 1] * X[int(np.argmin(d2[:, j]))]
         yield nearest
         yield X[int(np.argmin(d2.sum(axis=1)))].astype(float)
 
