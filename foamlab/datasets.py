@@ -237,6 +237,8 @@ def tendon_groups(sim, level=0.25, overlap=0.25):
     """
     n_t = sim.hand.n_tendons
     one = [np.arange(n_t)], np.ones((sim.n_nodes, 1))
+    if n_t == 0:
+        return one
     res = sim.solve(np.full(n_t, float(level)))
     if not res.converged or np.any(res.tendon_tensions <= 0):
         return one
