@@ -155,13 +155,18 @@ def _hand_digest(hand: Hand) -> str:
     return h.hexdigest()
 
 
+def _cache_key(hand_spec, options):
+    """Per thread: a Simulator and its kept equilibria hold solver state."""
+    return (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
+            json.dumps(options, sort_keys=True), threading.get_ident())
+
+
 def _simulator(hand_spec, options):
     """One Simulator per worker thread and configuration (set-up is not free; a
     Simulator holds solver state, so threads must not share one)."""
     from .simulator import Simulator
 
-    key = (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
-           json.dumps(options, sort_keys=True), threading.get_ident())
+    key = _cache_key(hand_spec, options)
     if key not in _SIMULATORS:
         opts = dict(options)
         if "material" in opts:
@@ -361,8 +366,7 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
     fails too, from rest.
     """
     sim = _simulator(hand_spec, options)
-    key = (hand_spec if isinstance(hand_spec, str) else _hand_digest(hand_spec),
-           json.dumps(options, sort_keys=True), threading.get_ident())
+    key = _cache_key(hand_spec, options)
     if key not in _RESERVOIRS:
         _RESERVOIRS[key] = _Reservoir(reservoir_size, *tendon_groups(sim))
     reservoir = _RESERVOIRS[key]
@@ -388,11 +392,11 @@ def _solve_warm(sim, a, reservoir, prev, warm_radius):
     poses in [0, 1]: the fitted patchwork inverts an element for 3 of 4, the nearest
     patchwork then works for 9 of 10 of those, and this order doubled the rate."""
     spent = 0
-    loads = sim._loads(None)
     for guess in reservoir.guesses(a, warm_radius):
-        if not np.isfinite(sim._energy(guess, a, loads)):
+        try:
+            res = sim.solve(a, x0=guess, continuation=False)
+        except ValueError:          # the guess inverts an element (solve checks x0)
             continue
-        res = sim.solve(a, x0=guess, continuation=False)
         if res.converged:
             return res, spent
         spent += res.iterations

@@ -495,16 +495,20 @@ class Simulator:
                               f"after {res.iterations} iterations)")
         return res
 
-    def _factor_at(self, res: SolveResult):
-        """Factor the Hessian at an equilibrium we warm-start from, unless the factor
-        held is already its own: the first step from it is then the exact
-        implicit-function predictor. Measured on the four-finger hand, warm starts
-        0.16 away in activation space: 37 ms per solve with the start's own factor,
-        52 ms with a neighbour's (the priming costs ~3 ms of that)."""
+    def _factor_at(self, res: SolveResult) -> bool:
+        """Factor the Hessian at an equilibrium (False if it is not positive
+        definite). A warm start from a result whose factor is not the one held does
+        this first, so that its first step is the exact implicit-function predictor.
+        Measured on the four-finger hand, warm starts 0.16 away in activation space:
+        37 ms per solve with the start's own factor, 52 ms with a neighbour's (the
+        priming costs ~3 ms of that)."""
         E, g = self._evaluate(res.x, res.activations, self._loads(res.forces), want_hess=True)
         self._memory = None
         if g is None or not self._try_factorize():
-            self._factor_valid = False
+            self._factor_valid, self._factor_owner = False, None
+            return False
+        self._factor_owner = res
+        return True
 
     def _result(self, x, a, f, stats, stages, seconds):
         lengths = self.tendon_lengths(x)
@@ -721,11 +725,9 @@ class Simulator:
             raise ValueError("the Jacobians need a converged equilibrium "
                              f"(this result: {res.message})")
         x, a = res.x, res.activations
-        _, g = self._evaluate(x, a, self._loads(res.forces), want_hess=True)
-        if not self._try_factorize():
+        if not self._factor_at(res):
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
-        self._memory, self._factor_owner = None, res
         lc = self.rest_lengths * (1.0 - a)
         lengths = self.tendon_lengths(x)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
