@@ -8,8 +8,8 @@ Prints, for foamlab's solver and for a plain baseline measured in the same run
 (Newton with a fresh COO -> CSC assembly and ``scipy.sparse.linalg.spsolve`` every
 iteration, no reuse of anything), the median time of
 
-- a solve from rest to random activations in [0, 0.5], and
-- a warm-started slider step (one tendon changes by 0.05),
+- a solve from rest to random activations in [0, 1] (contractions up to 50 %), and
+- a warm-started slider step (one tendon's activation changes by 0.1),
 
 with Newton iterations and the speed-up, plus where one Newton iteration's time goes,
 and the rate of dataset generation in this process (one worker; its warm starts get
@@ -55,8 +55,9 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
         elem = np.zeros(n_elem)
         E = fem.elastic_gradient_hessian(x, sim._tets, sim._Dm_inv, sim._vol, sim._mu, sim._lam,
                                          grad, elem, identity, True, False)
-        Et, _ = fem.tendon_terms(x, sim._path_nodes, sim._path_ptr, sim.rest_lengths, a,
-                                 sim.tendon_stiffness, grad, sim._tendon_hess, True)
+        Et, _ = fem.tendon_terms(x, sim._path_nodes, sim._path_ptr, sim.rest_lengths,
+                                 sim.contraction_levels(a), sim.tendon_stiffness, grad,
+                                 sim._tendon_hess, True)
         d = x[sim._pins] - sim.rest[sim._pins]
         E += Et + 0.5 * sim.pin_stiffness * np.sum(d * d) - np.sum(loads * x)
         grad[sim._pins] += sim.pin_stiffness * d
@@ -83,14 +84,14 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
     return x, max_iter, False
 
 
-def _slider_sequence(n_tendons, steps, rng, start, high=0.5):
+def _slider_sequence(n_tendons, steps, rng, start, high=1.0):
     """Activations a slider user would produce: each step moves one tendon (in turn)
-    by +0.05 or -0.05 at random, staying within [0, high] (the paper's range)."""
+    by +0.1 or -0.1 at random, staying within [0, high]."""
     a = start.copy()
     seq = []
     for k in range(steps):
         t = k % n_tendons
-        delta = 0.05 if rng.random() < 0.5 else -0.05
+        delta = 0.1 if rng.random() < 0.5 else -0.1
         if not 0.0 <= a[t] + delta <= high:
             delta = -delta
         a = a.copy()
@@ -126,8 +127,8 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
     hand = hands.four_finger()
     sim = Simulator(hand, linear_solver=linear_solver)
     rng = np.random.default_rng(seed)
-    sim.solve(rng.uniform(0, 0.5, hand.n_tendons))              # compile the kernels
-    targets = [rng.uniform(0, 0.5, hand.n_tendons) for _ in range(n_solves)]
+    sim.solve(rng.uniform(0, 1, hand.n_tendons))              # compile the kernels
+    targets = [rng.uniform(0, 1, hand.n_tendons) for _ in range(n_solves)]
     t_rest, it_rest, fac_rest = [], [], []
     for a in targets:
         t0 = time.perf_counter()
@@ -187,7 +188,7 @@ def _dataset_rate(n, seed, linear_solver):
 
     datasets._RESERVOIRS.clear()            # start empty, as a fresh worker does
     t0 = time.perf_counter()
-    ds = datasets.generate("four_finger", n, seed=seed, high=0.5, progress=False,
+    ds = datasets.generate("four_finger", n, seed=seed, progress=False,
                            simulator_options={"linear_solver": linear_solver})
     seconds = time.perf_counter() - t0
     return {"dataset_poses": n, "dataset_poses_per_second": n / seconds,
@@ -228,7 +229,7 @@ def main(argv=None):
     for k, v in r["one_iteration"].items():
         print(f"  {k:32s}{v:8.2f} ms")
     if args.dataset:
-        print(f"dataset generation, {r['dataset_poses']} poses in [0, 0.5], this process: "
+        print(f"dataset generation, {r['dataset_poses']} poses in [0, 1], this process: "
               f"{r['dataset_poses_per_second']:.1f} poses/s, {r['dataset_iterations_per_pose']:.1f} "
               f"iterations per pose, {r['dataset_unconverged']} unconverged")
     if args.json:

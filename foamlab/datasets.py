@@ -8,8 +8,9 @@ converged flag, iterations and residual of every pose, with metadata. It
 - runs in-process, on a local Dask cluster (``n_workers`` > 1), or on any Dask
   scheduler address: the samples depend only on the seed, and the solved fingertips
   agree to the solver's tolerance (~0.1 um) however the work is split, wherever a
-  pose has one equilibrium (checked on 100,000 poses over [0, 0.5]; over [0, 1] some
-  poses have several, and which one is reached depends on the start);
+  pose has one equilibrium (checked on 100,000 poses of the four-finger hand over
+  [0, 1], contractions up to 50 %; with larger maximum contractions some poses have
+  several, and which one is reached depends on the start);
 - warm-starts every pose from a patchwork guess: each finger (each group of tendons
   that moves one part of the hand, :func:`tendon_groups`) from a local linear fit
   through the solved poses nearest in that finger's own activations; Newton then
@@ -47,7 +48,9 @@ __all__ = ["Dataset", "sample_activations", "locality_chunks", "tendon_groups", 
            "main"]
 
 FORMAT = "foamlab-dataset"
-FORMAT_VERSION = 1
+#: 2: activations are normalised (contraction level = activation x max_contraction,
+#: recorded in the metadata); version 1 stored contraction levels themselves
+FORMAT_VERSION = 2
 ARRAYS = ("activations", "fingertips", "converged", "iterations", "residual")
 _BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 #: recorded in every dataset: where a pose can have more than one equilibrium (large
@@ -118,7 +121,23 @@ class Dataset:
             if missing:
                 raise ValueError(f"{path} is not a foamlab dataset: it lacks {missing}")
             meta = json.loads(str(z["metadata"])) if "metadata" in z else {}
-            return cls(*(z[k] for k in ARRAYS), metadata=meta)
+            arrays = [z[k] for k in ARRAYS]
+        if meta.get("version", 1) < 2 and "max_contraction" not in meta:
+            # version 1 stored contraction levels: activation 1 meant contraction 1
+            meta["max_contraction"] = [1.0] * arrays[0].shape[1]
+        return cls(*arrays, metadata=meta)
+
+    def check_hand(self, hand) -> None:
+        """Raise ValueError unless this dataset's activations mean the same contraction
+        levels on ``hand`` (same tendon count and max_contraction) as when it was made."""
+        n_t = self.activations.shape[1]
+        if hand.n_tendons != n_t:
+            raise ValueError(f"the dataset has {n_t} tendons, the hand {hand.n_tendons}")
+        made = self.metadata.get("max_contraction")
+        if made is not None and not np.allclose(made, hand.max_contraction):
+            raise ValueError(f"the dataset's activations were made with max_contraction {made}, "
+                             f"the hand has {hand.max_contraction.tolist()}: the same activation "
+                             f"would mean another contraction (use hand.with_max_contraction(...))")
 
     def summary(self) -> str:
         m = self.metadata
@@ -152,6 +171,7 @@ def _hand_digest(hand: Hand) -> str:
     h = hashlib.sha1(hand.nodes.tobytes())
     h.update(hand.tets.tobytes())
     h.update(json.dumps({k: v.tolist() for k, v in hand.tendons.items()}).encode())
+    h.update(hand.max_contraction.tobytes())
     return h.hexdigest()
 
 
@@ -196,7 +216,7 @@ def locality_chunks(activations, chunk_size):
     Recursive median splits along the widest activation axis (a k-d tree), so each
     chunk covers one small cell of activation space and its poses can warm-start
     from each other: on 100,000 samples the typical step along a chunk's chain is
-    0.19 instead of 0.30 for chunks of random samples (Euclidean, [0, 0.5]^10).
+    0.38 instead of 0.60 for chunks of random samples (Euclidean, [0, 1]^10).
     The split depends only on the samples, so resuming a run finds the same chunks.
 
     Example
@@ -220,7 +240,7 @@ def locality_chunks(activations, chunk_size):
     return chunks
 
 
-def tendon_groups(sim, level=0.25, overlap=0.25):
+def tendon_groups(sim, level=0.5, overlap=0.25):
     """Which tendons move the same part of the hand, and how much each node belongs
     to each group.
 
@@ -389,7 +409,7 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
 def _solve_warm(sim, a, reservoir, prev, warm_radius):
     """The first valid guess (no inverted element), then the previous equilibrium,
     then rest; returns (result, iterations spent on failed tries). Measured on 600
-    poses in [0, 1]: the fitted patchwork inverts an element for 3 of 4, the nearest
+    poses with contractions up to 100 %: the fitted patchwork inverts an element for 3 of 4, the nearest
     patchwork then works for 9 of 10 of those, and this order doubled the rate."""
     spent = 0
     for guess in reservoir.guesses(a, warm_radius):
@@ -414,7 +434,7 @@ def _solve_warm(sim, a, reservoir, prev, warm_radius):
 def _manifest(hand_name, hand, n, seed, low, high, chunk_size, options):
     return {"format": FORMAT + "-parts", "version": FORMAT_VERSION, "hand": hand_name,
             "n_nodes": hand.n_nodes, "n_tets": hand.n_tets, "tendons": hand.tendon_names,
-            "n": int(n), "seed": seed, "low": np.asarray(low, float).tolist(),
+            "max_contraction": hand.max_contraction.tolist(), "n": int(n), "seed": seed, "low": np.asarray(low, float).tolist(),
             "high": np.asarray(high, float).tolist(), "chunk_size": int(chunk_size),
             "chunking": "k-d cells", "simulator": options}
 
@@ -471,7 +491,7 @@ def generate(hand="four_finger", n=1000, *, seed=0, low=0.0, high=1.0, out=None,
         if out.exists() and not overwrite:
             existing = Dataset.load(out)
             same = all(existing.metadata.get(k) == manifest[k]
-                       for k in ("hand", "n", "seed", "low", "high", "simulator"))
+                       for k in ("hand", "max_contraction", "n", "seed", "low", "high", "simulator"))
             if same and existing.metadata.get("n_nodes") == manifest["n_nodes"]:
                 return existing
             raise ValueError(f"{out} already holds a dataset made with other settings; "
@@ -622,12 +642,13 @@ def _assemble(A, chunks, results, manifest, seconds, solved, n_workers, schedule
         for name in arrays:
             arrays[name][idx] = results[k][name]
     solved_poses = sum(len(chunks[k]) for k in solved)
-    meta = {key: manifest[key] for key in ("hand", "n_nodes", "n_tets", "tendons", "n", "seed",
-                                           "low", "high", "simulator")}
+    meta = {key: manifest[key] for key in ("hand", "n_nodes", "n_tets", "tendons", "max_contraction",
+                                           "n", "seed", "low", "high", "simulator")}
     meta.update({
         "format": FORMAT, "version": FORMAT_VERSION,
         "source": "simulation (foamlab.Simulator): no instrument measured these poses",
-        "units": "activations: contraction levels in [0, 1]; fingertips: metres",
+        "units": ("activations: normalised, in [0, 1] (contraction level = activation x "
+                  "max_contraction); fingertips: metres"),
         "fingertip_layout": "row = flattened (n_fingers, 3) in the hand's fingertip order",
         "foamlab_version": __version__, "python": platform.python_version(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),

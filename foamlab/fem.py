@@ -13,7 +13,10 @@ with, per linear tetrahedron of rest volume V and deformation gradient F = Ds Dm
 
 and, per tendon (a polyline through mesh nodes with current length l(x)),
 
-    E_t = k_t/2 max(0, l(x) - l_c)^2,   l_c = l_0 (1 - alpha).
+    E_t = k_t/2 max(0, l(x) - l_c)^2,   l_c = l_0 (1 - alpha)
+
+for a contraction level alpha (the Simulator turns normalised activations into
+contraction levels: alpha = a * max_contraction).
 """
 from __future__ import annotations
 
@@ -254,7 +257,7 @@ SEGMENT_SMOOTHING = 1e-6
 
 
 @njit(cache=True)
-def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, hess_out, want_hess):
+def tendon_terms(x, path_nodes, path_ptr, rest_lengths, contractions, k, grad, hess_out, want_hess):
     """Unilateral tendon springs. Returns (energy, lengths); adds into ``grad``.
 
     Tendon t runs through ``path_nodes[path_ptr[t]:path_ptr[t+1]]``. With
@@ -294,7 +297,7 @@ def tendon_terms(x, path_nodes, path_ptr, rest_lengths, activations, k, grad, he
                 dl[q, i] -= u[q, i]
                 dl[q + 1, i] += u[q, i]
         lengths[t] = length
-        lc = rest_lengths[t] * (1.0 - activations[t])
+        lc = rest_lengths[t] * (1.0 - contractions[t])
         stretch = length - lc
         size = 3 * m
         if stretch > 0.0:

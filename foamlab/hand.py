@@ -3,7 +3,8 @@
 A hand is stored as two files side by side (see ``data/README.md``):
 
 - ``NAME.json``: human-readable header: format version, units, metadata, pinned
-  nodes, tendon routings (ordered node paths) and fingertips (node sets);
+  nodes, tendon routings (ordered node paths), each tendon's maximum contraction and
+  fingertips (node sets);
 - ``NAME.npz``: the arrays ``nodes`` (n, 3) float64 in metres, ``tets`` (m, 4) int
   and ``faces`` (k, 3) int (outward-oriented surface triangles).
 """
@@ -14,10 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Hand", "boundary_faces"]
+__all__ = ["Hand", "boundary_faces", "DEFAULT_MAX_CONTRACTION"]
 
 FORMAT = "foamlab-hand"
-FORMAT_VERSION = 1
+#: 2 added ``max_contraction``; a version-1 file has none and reads as 1.0 (there an
+#: activation was the contraction level itself, so its recorded activations keep their meaning)
+FORMAT_VERSION = 2
+
+#: The contraction level alpha (l_c = l_0 (1 - alpha)) that activation 1 asks of a tendon.
+#: The paper validated its model from 0 % to 50 % contraction and gave each physical
+#: tendon a "maximum actuation" (normalised actuation 1); beyond about 0.6 a tendon of
+#: this stiffness pulls kilonewtons and crushes the foam, which no servo can do.
+DEFAULT_MAX_CONTRACTION = 0.5
 
 
 def boundary_faces(tets: np.ndarray, nodes: np.ndarray | None = None) -> np.ndarray:
@@ -68,6 +77,9 @@ class Hand:
     faces : (n_faces, 3) int array, outward surface triangles
     pins : (n_pins,) int array, nodes held to their rest position by stiff springs
     tendons : dict name -> (m_i,) int array, the ordered node path of each tendon
+    max_contraction : (n_tendons,) float array in (0, 1], tendon order: the contraction
+        level that activation 1 means for each tendon (activation a contracts tendon t
+        to l_c = l_0 (1 - a max_contraction[t]))
     fingertips : dict name -> int array, the node set whose mean is the fingertip
     metadata : dict, free-form (units, provenance, ...)
 
@@ -79,19 +91,21 @@ class Hand:
     (10, 4)
     """
 
-    def __init__(self, nodes, tets, faces, pins, tendons, fingertips, metadata):
+    def __init__(self, nodes, tets, faces, pins, tendons, fingertips, metadata, max_contraction):
         self.nodes = nodes
         self.tets = tets
         self.faces = faces
         self.pins = pins
         self.tendons = tendons
+        self.max_contraction = max_contraction
         self.fingertips = fingertips
         self.metadata = metadata
 
     # ------------------------------------------------------------------ building
     @classmethod
     def from_arrays(cls, nodes, tets, pins, tendons=None, fingertips=None, *, faces=None,
-                    metadata=None, fix_orientation: bool = False) -> "Hand":
+                    metadata=None, fix_orientation: bool = False,
+                    max_contraction=DEFAULT_MAX_CONTRACTION) -> "Hand":
         """Build and validate a hand from plain arrays.
 
         Parameters
@@ -102,6 +116,8 @@ class Hand:
         tendons : {name: node path}, each path at least two nodes long.
         fingertips : {name: node indices}; a fingertip is the mean of its nodes.
         faces : optional surface triangles; computed from the tets when omitted.
+        max_contraction : the contraction level of activation 1, in (0, 1]: one number
+            for every tendon, one per tendon in order, or {name: value}.
         fix_orientation : reorder the nodes of negatively oriented tets instead of
             rejecting them.
 
@@ -182,7 +198,19 @@ class Hand:
         else:
             faces = _index_array(np.asarray(faces).ravel(), "faces", n).reshape(-1, 3)
         return cls(nodes, np.ascontiguousarray(tets), faces, pins, clean_tendons, clean_tips,
-                   dict(metadata or {}))
+                   dict(metadata or {}), _max_contraction(max_contraction, list(clean_tendons)))
+
+    def with_max_contraction(self, max_contraction) -> "Hand":
+        """A copy of this hand whose activation 1 means another contraction level.
+
+        Example
+        -------
+        >>> import foamlab
+        >>> foamlab.hands.four_finger().with_max_contraction(0.3).max_contraction[:2]
+        array([0.3, 0.3])
+        """
+        return Hand(self.nodes, self.tets, self.faces, self.pins, self.tendons, self.fingertips,
+                    dict(self.metadata), _max_contraction(max_contraction, self.tendon_names))
 
     # ---------------------------------------------------------------- properties
     @property
@@ -246,6 +274,7 @@ class Hand:
             "metadata": self.metadata,
             "pins": self.pins.tolist(),
             "tendons": {k: v.tolist() for k, v in self.tendons.items()},
+            "max_contraction": dict(zip(self.tendon_names, self.max_contraction.tolist())),
             "fingertips": {k: v.tolist() for k, v in self.fingertips.items()},
         }
         np.savez_compressed(npz_path, nodes=self.nodes, tets=self.tets.astype(np.int32),
@@ -271,7 +300,29 @@ class Hand:
             nodes, tets, faces = arrays["nodes"], arrays["tets"], arrays["faces"]
         return cls.from_arrays(nodes, tets, pins=header["pins"], tendons=header["tendons"],
                                fingertips=header["fingertips"], faces=faces,
-                               metadata=header.get("metadata", {}))
+                               metadata=header.get("metadata", {}),
+                               max_contraction=header.get("max_contraction", 1.0))
+
+
+def _max_contraction(value, names: list) -> np.ndarray:
+    if isinstance(value, dict):
+        unknown = sorted(set(value) - set(names))
+        missing = [n for n in names if n not in value]
+        if unknown or missing:
+            raise ValueError(f"max_contraction must give every tendon a value: "
+                             f"unknown {unknown}, missing {missing}")
+        value = [value[n] for n in names]
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (len(names),)).copy()
+    except (ValueError, TypeError):
+        raise ValueError(f"max_contraction must be one number or one per tendon "
+                         f"({len(names)}), got {value!r}") from None
+    bad = ~np.isfinite(arr) | (arr <= 0) | (arr > 1)
+    if bad.any():
+        i = int(np.nonzero(bad)[0][0])
+        raise ValueError(f"max_contraction must lie in (0, 1] (a fraction of the rest length): "
+                         f"tendon {names[i]!r} has {arr[i]}")
+    return arr
 
 
 def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:

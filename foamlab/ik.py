@@ -373,6 +373,8 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
                              f"--out (or delete it) to start afresh")
         done = old["rows"]
     sim = Simulator(_hand_from_spec(train.metadata.get("hand", hand)))
+    train.check_hand(sim.hand)
+    test.check_hand(sim.hand)
     models = open_model_store(out / "models" if models is None else models, train)
     rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(n_seeds)),
                           progress=progress, done=done,

@@ -303,7 +303,7 @@ class SimulationRefined(_Learner):
         plus 1e-6): the pose barely changes, but their Jacobian columns, zero while
         slack, now tell Levenberg-Marquardt what pulling them would do."""
         sim = self.simulator
-        threshold = 1.0 - res.tendon_lengths / sim.rest_lengths + 1e-6
+        threshold = (1.0 - res.tendon_lengths / sim.rest_lengths) / sim.max_contraction + 1e-6
         slack = (res.tendon_tensions <= 0) & (threshold <= self.high) & (threshold > a)
         if not slack.any():
             return a, res

@@ -269,6 +269,7 @@ class Simulator:
         self._path_nodes = np.concatenate(paths).astype(np.int64) if paths else np.zeros(0, np.int64)
         self._path_ptr = np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64)
         self.rest_lengths = hand.tendon_rest_lengths if paths else np.zeros(0)
+        self.max_contraction = np.asarray(hand.max_contraction, dtype=float).copy()
         self._pins = hand.pins.astype(np.int64)
         # fingertip averaging operator S: (3 F, 3 n)
         rows, cols, vals = [], [], []
@@ -342,8 +343,9 @@ class Simulator:
 
     def _tendons_pins_loads(self, x, a, f_const, grad, want_hess):
         """Tendon, pin and load energies; their gradients are added into grad."""
-        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
-                                 self.tendon_stiffness, grad, self._tendon_hess, want_hess)
+        Et, _ = fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths,
+                                 self.contraction_levels(a), self.tendon_stiffness, grad,
+                                 self._tendon_hess, want_hess)
         return Et + fem.pins_and_loads(x, self.rest, self._pins, self.pin_stiffness, f_const, grad)
 
     def _energy(self, x, a, f_const):
@@ -391,8 +393,25 @@ class Simulator:
     def tendon_tensions(self, x, activations) -> np.ndarray:
         """Tension k_t max(0, l - l_c) of each tendon (N)."""
         a = self._check_activations(activations)
-        stretch = self.tendon_lengths(x) - self.rest_lengths * (1.0 - a)
+        stretch = self.tendon_lengths(x) - self.contracted_lengths(a)
         return self.tendon_stiffness * np.maximum(stretch, 0.0)
+
+    def contraction_levels(self, activations) -> np.ndarray:
+        """The paper's contraction level alpha_c of each tendon for normalised activations:
+        alpha_c = a * hand.max_contraction (activation 1 = the tendon's maximum actuation).
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> sim.contraction_levels(np.full(10, 0.6))[:2]          # max contraction 0.5
+        array([0.3, 0.3])
+        """
+        return self.max_contraction * np.asarray(activations, dtype=float)
+
+    def contracted_lengths(self, activations) -> np.ndarray:
+        """l_c = l_0 (1 - alpha_c) of each tendon (m): taut beyond it, slack below."""
+        return self.rest_lengths * (1.0 - self.contraction_levels(activations))
 
     def fingertips_of(self, x) -> np.ndarray:
         """Fingertip positions (n_fingers, 3): the mean of each fingertip's nodes."""
@@ -402,11 +421,13 @@ class Simulator:
     # ------------------------------------------------------------------ solving
     def solve(self, activations, x0=None, forces=None, *, strict: bool | None = None,
               max_iter: int | None = None, continuation: bool = True) -> SolveResult:
-        """Static equilibrium for tendon activations (contraction levels) in [0, 1].
+        """Static equilibrium for normalised tendon activations in [0, 1].
 
         Parameters
         ----------
-        activations : (n_tendons,) contraction levels alpha; l_c = l_0 (1 - alpha).
+        activations : (n_tendons,) in [0, 1]: 0 leaves a tendon at its rest length, 1
+            contracts it to ``hand.max_contraction`` (paper: "maximum actuation"); the
+            contraction level is alpha_c = a max_contraction and l_c = l_0 (1 - alpha_c).
         x0 : warm start: node positions (n_nodes, 3), or a previous SolveResult (then
             its activations seed the load continuation, if one is needed).
         forces : optional (n_nodes, 3) external nodal forces in N.
@@ -512,7 +533,7 @@ class Simulator:
 
     def _result(self, x, a, f, stats, stages, seconds):
         lengths = self.tendon_lengths(x)
-        tensions = self.tendon_stiffness * np.maximum(lengths - self.rest_lengths * (1.0 - a), 0.0)
+        tensions = self.tendon_stiffness * np.maximum(lengths - self.contracted_lengths(a), 0.0)
         return SolveResult(
             x=x, activations=a.copy(), forces=None if f is None else f.copy(),
             fingertips=self.fingertips_of(x), converged=bool(stats["converged"]),
@@ -555,8 +576,9 @@ class Simulator:
                 p = -memory.apply(g.ravel(), self._factor.solve)
             else:
                 if not have_hess:
-                    fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths, a,
-                                     self.tendon_stiffness, np.zeros_like(x), self._tendon_hess, True)
+                    fem.tendon_terms(x, self._path_nodes, self._path_ptr, self.rest_lengths,
+                                     self.contraction_levels(a), self.tendon_stiffness,
+                                     np.zeros_like(x), self._tendon_hess, True)
                     self._assemble_hessian(x)
                     have_hess = True
                 stats["factorizations"] += 1
@@ -710,7 +732,8 @@ class Simulator:
 
         Implicit function theorem: at equilibrium g(x, a) = 0, so
         H dx/da = -dg/da with dg/da_t = k_t l0_t dl_t/dx for a taut tendon (zero for
-        a slack one). One factorisation of H, one solve per tendon.
+        a slack one), times d alpha_c / d a = max_contraction_t. One factorisation of H,
+        one solve per tendon.
 
         Example
         -------
@@ -728,7 +751,7 @@ class Simulator:
         if not self._factor_at(res):
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
-        lc = self.rest_lengths * (1.0 - a)
+        lc = self.contracted_lengths(a)
         lengths = self.tendon_lengths(x)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
         for t, path in enumerate(self.hand.tendons.values()):
@@ -743,7 +766,7 @@ class Simulator:
             dl[1:] += u
             col = np.zeros((self.n_nodes, 3))
             np.add.at(col, path, dl)
-            rhs[:, t] = -self.tendon_stiffness * self.rest_lengths[t] * col.ravel()
+            rhs[:, t] = -(self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]) * col.ravel()
         return self._factor.solve(rhs) if rhs.shape[1] else rhs
 
     # ------------------------------------------------------------ input checks
@@ -759,7 +782,8 @@ class Simulator:
         out = (a < 0) | (a > 1)
         if out.any():
             i = int(np.nonzero(out)[0][0])
-            raise ValueError(f"activations must lie in [0, 1] (contraction levels); tendon "
+            raise ValueError(f"activations must lie in [0, 1] (0 = rest length, 1 = the tendon's "
+                             f"maximum contraction, {self.max_contraction[i]:g} of it); tendon "
                              f"{self.hand.tendon_names[i]!r} has {a[i]}")
         return np.ascontiguousarray(a)
 

@@ -233,3 +233,17 @@ def test_an_inverted_guess_is_skipped_for_the_next_one(four_finger_sim):
     res, spent = datasets._solve_warm(sim, a, Guesses(), None, 1.0)
     assert res.converged and spent == 0
     np.testing.assert_allclose(res.fingertips, sim.solve(a).fingertips, atol=1e-6)
+
+
+def test_a_dataset_knows_what_its_activations_meant(tmp_path, finger):
+    ds = generate(finger, 3, seed=0, high=0.3, progress=False)
+    assert ds.metadata["max_contraction"] == finger.max_contraction.tolist()
+    ds.check_hand(finger)
+    with pytest.raises(ValueError, match="max_contraction"):
+        ds.check_hand(finger.with_max_contraction(0.8))
+    # version 1 files stored contraction levels: they read as max_contraction 1
+    old = Dataset(ds.activations, ds.fingertips, ds.converged, ds.iterations, ds.residual,
+                  {k: v for k, v in ds.metadata.items() if k not in ("max_contraction", "version")})
+    back = Dataset.load(old.save(tmp_path / "v1.npz"))
+    assert back.metadata["max_contraction"] == [1.0, 1.0]
+    back.check_hand(finger.with_max_contraction(1.0))

@@ -9,8 +9,8 @@ from foamlab.datasets import generate
 
 @pytest.fixture(scope="module")
 def finger_data(finger):
-    train = generate(finger, 300, seed=0, high=0.5, progress=False)
-    test = generate(finger, 20, seed=1, high=0.5, progress=False)
+    train = generate(finger, 300, seed=0, progress=False)     # contractions up to 50 %
+    test = generate(finger, 20, seed=1, progress=False)
     assert train.converged.all() and test.converged.all()
     return finger, train, test
 

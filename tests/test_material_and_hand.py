@@ -61,6 +61,29 @@ def test_save_load_roundtrip(tmp_path, finger):
     for k in finger.tendons:
         np.testing.assert_array_equal(back.tendons[k], finger.tendons[k])
     assert back.metadata == finger.metadata
+    np.testing.assert_array_equal(back.max_contraction, finger.max_contraction)
+    other = finger.with_max_contraction({"flexor": 0.3, "extensor": 0.6})
+    np.testing.assert_array_equal(Hand.load(other.save(tmp_path / "other.json")).max_contraction, [0.3, 0.6])
+    np.testing.assert_array_equal(finger.max_contraction, [0.5, 0.5])      # the copy, not the hand
+
+
+def test_version_1_files_keep_their_activations_meaning(tmp_path, finger):
+    """Version 1 had no max_contraction: an activation was the contraction level itself."""
+    path = finger.save(tmp_path / "old.json")
+    header = json.loads(path.read_text())
+    header["version"] = 1
+    del header["max_contraction"]
+    path.write_text(json.dumps(header))
+    np.testing.assert_array_equal(Hand.load(path).max_contraction, [1.0, 1.0])
+
+
+@pytest.mark.parametrize("value, word", [
+    (0.0, r"\(0, 1\]"), (1.5, r"\(0, 1\]"), (float("nan"), r"\(0, 1\]"), ([0.5, 0.5, 0.5], "one per tendon"),
+    ({"flexor": 0.5}, "missing"), ({"flexor": 0.5, "extensor": 0.5, "thumb": 0.5}, "unknown"),
+])
+def test_bad_max_contraction(finger, value, word):
+    with pytest.raises(ValueError, match=word):
+        finger.with_max_contraction(value)
 
 
 def test_load_rejects_other_files(tmp_path):

@@ -333,10 +333,12 @@ def test_tendon_energy_is_the_unilateral_spring(finger):
     x = sim.rest.copy()
     a = np.array([0.2, 0.0])
     # at rest the foam, pins and the slack extensor store nothing; the flexor stores
-    # k/2 (l0 - l0 (1 - 0.2))^2
-    expected = 0.5 * sim.tendon_stiffness * (0.2 * sim.rest_lengths[0]) ** 2
+    # k/2 (l0 - l0 (1 - alpha))^2, alpha = 0.2 x max_contraction (activation -> contraction)
+    alpha = 0.2 * finger.max_contraction[0]
+    expected = 0.5 * sim.tendon_stiffness * (alpha * sim.rest_lengths[0]) ** 2
     assert sim.energy(x, a) == pytest.approx(expected, rel=1e-12)
-    np.testing.assert_allclose(sim.tendon_tensions(x, a), [sim.tendon_stiffness * 0.2 * sim.rest_lengths[0], 0])
+    np.testing.assert_allclose(sim.tendon_tensions(x, a), [sim.tendon_stiffness * alpha * sim.rest_lengths[0], 0])
+    np.testing.assert_allclose(sim.contracted_lengths(a), sim.rest_lengths * (1 - np.array([alpha, 0])))
 
 
 def test_fast_kernels_match_the_reference_kernel(four_finger_sim):
@@ -357,3 +359,15 @@ def test_fast_kernels_match_the_reference_kernel(four_finger_sim):
     grad -= sim._loads(None)
     np.testing.assert_allclose(g_fast, grad, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(fast, data, rtol=1e-10, atol=1e-6)
+
+
+def test_activation_one_is_the_tendons_maximum_contraction(finger):
+    """Activations are normalised: a max_contraction = the contraction level, so two
+    hands that differ only in max_contraction reach the same pose at the same level."""
+    a = Simulator(finger.with_max_contraction(0.3)).solve(np.array([1.0, 0.0]))
+    b = Simulator(finger.with_max_contraction(0.6)).solve(np.array([0.5, 0.0]))
+    assert a.converged and b.converged
+    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    np.testing.assert_allclose(a.tendon_lengths[0] / Simulator(finger).rest_lengths[0], 0.7, atol=0.05)
+    with pytest.raises(ValueError, match="maximum contraction"):
+        Simulator(finger).solve(np.array([1.2, 0.0]))
