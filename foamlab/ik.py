@@ -26,7 +26,7 @@ from . import learners as L
 from .datasets import Dataset, _chain_order
 
 __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare",
-           "summary_table", "plot_learning_curves", "METHODS", "PAPER_METHODS", "main"]
+           "merge", "summary_table", "plot_learning_curves", "METHODS", "PAPER_METHODS", "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
 #: is its budget of simulator calls, so it sits on the same axis as the others.
@@ -34,7 +34,9 @@ METHODS = {
     "nn": (lambda sim, seed, size: L.NearestNeighbor(), False),
     "ridge": (lambda sim, seed, size: L.Ridge(), False),
     "mlp": (lambda sim, seed, size: L.MLP(seed=seed), True),
-    "ddpg_her": (lambda sim, seed, size: L.DDPGHER(sim, total_timesteps=size, seed=seed), True),
+    # trains on its own copy of the simulator, so scoring it on ``sim`` mid-run
+    # (at checkpoints) leaves its training exactly as a run without scoring
+    "ddpg_her": (lambda sim, seed, size: L.DDPGHER(sim.copy(), total_timesteps=size, seed=seed), True),
     "local_linear": (lambda sim, seed, size: L.LocalLinear(), False),
     "refined": (lambda sim, seed, size: L.SimulationRefined(sim, base=L.LocalLinear()), False),
 }
@@ -102,13 +104,15 @@ def _training_rows(train: Dataset, size: int) -> np.ndarray:
 
 
 def _runs(methods, sizes, seeds, sizes_for=None):
-    """(method, size, seed) in the order they run; stochastic methods get every seed."""
+    """(method, size, seed) in the order they run; stochastic methods get every seed,
+    the others one row (seed 0, whatever the seeds, so rows of runs that were split by
+    seed merge without duplicates)."""
     for name in methods:
         if name not in METHODS:
             raise ValueError(f"unknown method {name!r}; choose from {sorted(METHODS)}")
         _, stochastic = METHODS[name]
         for size in (sizes_for or {}).get(name, sizes):
-            for seed in (seeds if stochastic else seeds[:1]):
+            for seed in (seeds if stochastic else (0,)):      # deterministic: one row, seed 0
                 yield name, int(size), int(seed)
 
 
@@ -222,6 +226,11 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     for name, size, seed in runs:
         if (name, size, seed) in have:
             continue
+        if name == "ddpg_her":
+            _ddpg_curve(train, test_targets, simulator, seed,
+                        [r[1] for r in runs if r[0] == name and r[2] == seed and r not in have],
+                        rows, have, on_row, progress)
+            continue
         if name == "mlp" and models is not None:
             _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
         model, fit_s = _fit(name, size, seed, train, simulator, models)
@@ -229,13 +238,41 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         row.update(size=size, seed=seed, fit_s=fit_s)
         if hasattr(model, "n_simulations_"):
             row["samples"] = int(model.n_simulations_)
-        rows.append(row)
-        if on_row is not None:
-            on_row(rows)
-        if progress:
-            progress(f"{name:13s} n={size:6d} seed={seed}: mean {row['mean_mm']:.2f} mm, "
-                     f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
+        _add_row(row, rows, have, on_row, progress)
     return rows
+
+
+def _add_row(row, rows, have, on_row, progress):
+    rows.append(row)
+    have.add(_row_key(row))
+    if on_row is not None:
+        on_row(rows)
+    if progress:
+        progress(f"{row['method']:13s} n={row['size']:6d} seed={row['seed']}: mean {row['mean_mm']:.2f} mm, "
+                 f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
+
+
+def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_row, progress):
+    """DDPG + HER's learning curve from one run per seed: training pauses at each
+    budget of simulator calls, is scored there, and goes on (not one run per budget:
+    the curve to 100,000 calls costs 100,000 solves, not 144,400). Rows are saved as
+    they come; a rerun trains again up to the largest budget still missing."""
+    budgets = sorted(set(budgets))
+    make, _ = METHODS["ddpg_her"]
+    model = make(simulator, seed, budgets[-1])
+    model.checkpoints = tuple(budgets)
+    idx = np.nonzero(train.converged)[0][:budgets[-1]]     # unused unless training_goals
+    clock = {"t0": time.perf_counter(), "paused": 0.0}
+
+    def score(steps, learner):
+        t = time.perf_counter()
+        row = evaluate(learner, simulator, test_targets, "ddpg_her")
+        row.update(size=steps, seed=seed, fit_s=t - clock["t0"] - clock["paused"],
+                   samples=int(learner.n_simulations_))
+        _add_row(row, rows, have, on_row, progress)
+        clock["paused"] += time.perf_counter() - t
+
+    model.fit(train.fingertips[idx], train.activations[idx], on_checkpoint=score)
 
 
 def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=print):
@@ -343,11 +380,13 @@ def _targets(test: Dataset, n_targets=None):
 
 
 def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets=None,
-            hand="four_finger", models=None, sizes_for=None, progress=print):
+            hand="four_finger", models=None, sizes_for=None, progress=print, first_seed=0):
     """Learning curves by re-simulation, written to ``out_dir`` after every row.
 
     Rerun with the same arguments to resume: rows in ``out_dir/results.json`` are
-    kept and fitted models in ``models`` (default ``out_dir/models``) reused.
+    kept and fitted models in ``models`` (default ``out_dir/models``) reused. Seeds
+    are ``first_seed`` ... ``first_seed + n_seeds - 1``: separate processes can run
+    different seeds into different folders, and :func:`merge` joins them.
     """
     from .datasets import _hand_from_spec
     from .simulator import Simulator
@@ -376,11 +415,46 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
     train.check_hand(sim.hand)
     test.check_hand(sim.hand)
     models = open_model_store(out / "models" if models is None else models, train)
-    rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(n_seeds)),
+    rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(first_seed, first_seed + n_seeds)),
                           progress=progress, done=done,
                           on_row=lambda rows: write_results(rows, out, meta),
                           models=models, sizes_for=sizes_for)
     write_results(rows, out, meta)
+    return rows
+
+
+def merge(out_dir, sources):
+    """Join the results of comparisons of the same data (same training and test sets
+    and targets, by content) run in separate folders, e.g. one seed per process.
+    A row present in several keeps its first; returns the merged rows.
+
+    Example
+    -------
+    >>> merge("results/ik_curves", ["results/ddpg_seed0", "results/ddpg_seed1"])  # doctest: +SKIP
+    """
+    results = []
+    for src in [out_dir, *sources]:
+        path = Path(src) / "results.json"
+        if path.exists():
+            results.append((src, json.loads(path.read_text())))
+        elif src != out_dir:
+            raise FileNotFoundError(f"no comparison results in {src} (no results.json)")
+    if not results:
+        raise ValueError("nothing to merge")
+    meta = results[0][1]["metadata"]
+    keys = ("train_digest", "test_digest", "n_targets")
+    rows, have = [], set()
+    for src, res in results:
+        if any(res["metadata"].get(k) != meta.get(k) for k in keys):
+            raise ValueError(f"{src} compares other data (training set, test set or targets) "
+                             f"than {results[0][0]}; only the same comparison can be merged")
+        for row in res["rows"]:
+            if _row_key(row) not in have:
+                have.add(_row_key(row))
+                rows.append(row)
+    order = {m: i for i, m in enumerate(METHODS)}
+    rows.sort(key=lambda r: (order.get(r["method"], len(order)), r["size"], r["seed"]))
+    write_results(rows, Path(out_dir), meta)
     return rows
 
 
@@ -406,6 +480,9 @@ def main(argv=None):
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("compare", help="learning curves of several methods (Fig. 9)")
     f = sub.add_parser("fit", help="only fit and store models (in parallel) for a later compare")
+    m = sub.add_parser("merge", help="join comparisons of the same data run in separate folders")
+    m.add_argument("sources", nargs="+", help="folders written by compare")
+    m.add_argument("--out", required=True, help="folder to write the merged results to")
     for p in (c, f):
         p.add_argument("--train", required=True, help="training dataset (.npz from foamlab.datasets)")
         p.add_argument("--methods", default="nn,ridge,mlp,local_linear,refined",
@@ -416,6 +493,8 @@ def main(argv=None):
     c.add_argument("--ddpg-sizes", default="100,300,1000,3000",
                    help="simulator-call budgets for ddpg_her (each is that many solves)")
     c.add_argument("--targets", type=int, default=None, help="use only the first N test targets")
+    c.add_argument("--first-seed", type=int, default=0,
+                   help="seeds are FIRST ... FIRST+SEEDS-1 (run seeds in parallel processes, then merge)")
     c.add_argument("--out", default="results/ik")
     c.add_argument("--models", default=None, help="model store (default OUT/models)")
     f.add_argument("--models", required=True, help="folder for the fitted models")
@@ -424,6 +503,10 @@ def main(argv=None):
     from foamlab import ik        # by module, not __main__, so names pickle and print right
 
     try:
+        if args.command == "merge":
+            rows = ik.merge(args.out, args.sources)
+            print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")
+            return
         sizes, methods = _ints(args.sizes), args.methods.split(",")
         if args.command == "fit":
             n = ik.fit_models(Dataset.load(args.train), methods, sizes, tuple(range(args.seeds)),
@@ -432,7 +515,7 @@ def main(argv=None):
             return
         rows = ik.compare(args.train, args.test, args.out, methods, sizes, args.seeds,
                           args.targets, models=args.models,
-                          sizes_for={"ddpg_her": _ints(args.ddpg_sizes)})
+                          sizes_for={"ddpg_her": _ints(args.ddpg_sizes)}, first_seed=args.first_seed)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")

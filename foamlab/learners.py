@@ -347,38 +347,71 @@ class SimulationRefined(_Learner):
 class DDPGHER(_Learner):
     """DDPG with hindsight experience replay (stable-baselines3) on the simulator.
 
-    ``fit(fingertips, activations)`` uses the training fingertips as the pool of goals
-    and interacts with the simulator for ``total_timesteps`` environment steps (each
-    one simulator solve; ``n_simulations_`` counts them, so the method sits on the same
-    sample axis as the supervised learners). ``predict`` rolls the policy out from rest
-    toward each target and returns the final activations.
+    ``fit(fingertips, activations)`` interacts with the simulator for
+    ``total_timesteps`` environment steps, toward goals drawn from the training
+    fingertips. Samples (``n_simulations_``) put the method on the same axis as the
+    supervised learners: every simulator solve and every goal drawn (a solved pose of
+    the training set) counts as one. With ``training_goals=False`` each goal is the
+    solve of random activations instead (the same count, more compute). ``predict`` rolls the policy out from rest
+    toward each target and returns the final activations; its rollouts run on a copy
+    of the simulator, so predicting never disturbs training.
+
+    ``checkpoints``: step counts at which ``fit`` pauses and calls
+    ``on_checkpoint(steps, self)`` (``predict`` then uses the policy as trained so
+    far). Training is split into ``learn`` calls that continue one another, so the
+    policy at a checkpoint is the one a run of that many steps ends with: one run
+    gives the whole learning curve.
 
     Parameters follow the paper's setting where it gives one; the rest are
     stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
     activations by up to ``step_size``; ``n_sampled_goal`` relabelled goals per
     transition with the "future" strategy.
+
+    Example
+    -------
+    >>> import foamlab, numpy as np
+    >>> from foamlab.datasets import generate
+    >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+    >>> train = generate(sim.hand, 10, seed=0, progress=False)
+    >>> seen = []
+    >>> model = DDPGHER(sim, total_timesteps=40, learning_starts=10, batch_size=8,
+    ...                 checkpoints=(20,)).fit(train.fingertips, train.activations,
+    ...                 on_checkpoint=lambda steps, m: seen.append(steps))
+    >>> seen, model.predict(train.fingertips[:2]).shape
+    ([20, 40], (2, 10))
     """
 
     def __init__(self, simulator=None, total_timesteps=20000, max_steps=5, step_size=0.25,
-                 n_sampled_goal=4, learning_starts=200, batch_size=256, seed=0, low=0.0, high=1.0):
+                 n_sampled_goal=4, learning_starts=200, batch_size=256, seed=0, low=0.0, high=1.0,
+                 checkpoints=(), training_goals=True):
         self.simulator, self.total_timesteps, self.max_steps = simulator, total_timesteps, max_steps
         self.step_size, self.n_sampled_goal, self.learning_starts = step_size, n_sampled_goal, learning_starts
         self.batch_size, self.seed, self.low, self.high = batch_size, seed, low, high
+        self.checkpoints, self.training_goals = checkpoints, training_goals
 
-    def _env(self, goal_pool=None):
+    def _env(self, simulator, goal_pool=None, reservoir_size=20000):
         from .rl import FoamHandGoalEnv
 
         if self.simulator is None:
             raise ValueError("DDPGHER learns by acting on a simulator: DDPGHER(simulator=foamlab.Simulator(hand))")
-        return FoamHandGoalEnv(self.simulator, self.max_steps, self.step_size, self.low, self.high,
-                               goal_pool=goal_pool, seed=self.seed)
+        return FoamHandGoalEnv(simulator, self.max_steps, self.step_size, self.low, self.high,
+                               goal_pool=goal_pool, seed=self.seed, reservoir_size=reservoir_size)
 
-    def fit(self, fingertips, activations):
+    def _stops(self):
+        total = int(self.total_timesteps)
+        stops = sorted({int(c) for c in self.checkpoints} | {total})
+        if stops[0] < 1 or stops[-1] > total:
+            raise ValueError(f"checkpoints must lie in [1, total_timesteps={total}], got {sorted(self.checkpoints)}")
+        return stops
+
+    def fit(self, fingertips, activations, on_checkpoint=None):
         from stable_baselines3 import DDPG, HerReplayBuffer
         from stable_baselines3.common.noise import NormalActionNoise
 
         X, Y = _check_xy(fingertips, activations)
-        self.env_ = self._env(goal_pool=X)
+        stops = self._stops()
+        self.env_ = self._env(self.simulator, goal_pool=X if self.training_goals else None)
+        self._rollout_env = None
         n_t = self.env_.action_space.shape[0]
         self.model_ = DDPG(
             "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
@@ -386,18 +419,27 @@ class DDPGHER(_Learner):
             action_noise=NormalActionNoise(np.zeros(n_t), 0.2 * np.ones(n_t)),
             replay_buffer_class=HerReplayBuffer,
             replay_buffer_kwargs=dict(n_sampled_goal=self.n_sampled_goal, goal_selection_strategy="future"))
-        self.model_.learn(total_timesteps=int(self.total_timesteps))
-        self.n_simulations_ = self.env_.n_simulations
         self.n_features_in_ = X.shape[1]
+        done = 0
+        for stop in stops:
+            # continuing learn() calls (no reset of counters, env or noise) add up to one run
+            self.model_.learn(total_timesteps=stop - done, reset_num_timesteps=done == 0)
+            done = stop
+            self.n_simulations_ = self.env_.n_simulations
+            if on_checkpoint is not None:
+                on_checkpoint(stop, self)
         return self
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)
-        out = np.empty((len(X), self.env_.action_space.shape[0]))
+        if self._rollout_env is None:
+            self._rollout_env = self._env(self.simulator.copy(), reservoir_size=5000)
+        env = self._rollout_env
+        out = np.empty((len(X), env.action_space.shape[0]))
         for i, goal in enumerate(X):
-            obs = self.env_.set_goal(goal)
+            obs = env.set_goal(goal)
             for _ in range(self.max_steps):
                 action, _ = self.model_.predict(obs, deterministic=True)
-                obs, _, _, _, _ = self.env_.step(action)
-            out[i] = self.env_._a
+                obs, _, _, _, _ = env.step(action)
+            out[i] = env._a
         return self._clip(out)

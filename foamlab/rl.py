@@ -1,8 +1,13 @@
 """A goal-conditioned Gymnasium environment over the simulator, for DDPG + HER.
 
-An episode starts from a random reachable pose and asks for a target pose (fingertip
-positions of another random reachable pose). Each action changes the activations by up
-to ``step_size`` per tendon; the simulator (warm-started) gives the new fingertips.
+An episode starts from rest (all tendons slack) and asks for a target pose: the
+fingertips of random activations, solved, or a pose drawn from a pool of solved ones
+(a training set). Each action changes the activations by up to ``step_size`` per
+tendon; the simulator gives the new fingertips, warm-started like dataset generation
+from a patchwork of the equilibria this environment has already solved
+(:func:`foamlab.datasets.tendon_groups`), so a step costs about a third of a solve
+from the previous pose alone once the space is covered. Every solve is to the full
+tolerance: the warm start changes the time, not the answer.
 The reward is minus the mean fingertip distance in centimetres, vectorised so that
 hindsight experience replay can relabel goals (``compute_reward``).
 """
@@ -18,13 +23,27 @@ __all__ = ["FoamHandGoalEnv"]
 class FoamHandGoalEnv(gym.Env):
     """Goal-conditioned environment: dict observation with ``observation``
     (activations and fingertips), ``achieved_goal`` and ``desired_goal`` (flattened
-    fingertips, metres). ``n_simulations`` counts simulator calls (the samples that
-    put reinforcement learning on the same axis as the supervised learners)."""
+    fingertips, metres).
+
+    ``n_simulations`` counts the samples that put reinforcement learning on the same
+    axis as the supervised learners: every simulator solve, and every goal drawn from
+    ``goal_pool`` (each is a pose somebody solved). The rest pose every episode starts
+    from is solved once and counted once.
+
+    Example
+    -------
+    >>> import foamlab, numpy as np
+    >>> env = FoamHandGoalEnv(foamlab.Simulator(foamlab.hands.four_finger()), seed=0)
+    >>> obs, _ = env.reset()
+    >>> obs, reward, _, _, _ = env.step(np.full(10, 0.5))
+    >>> env.n_simulations, reward < 0
+    (3, True)
+    """
 
     metadata = {"render_modes": []}
 
     def __init__(self, simulator, max_steps=5, step_size=0.25, low=0.0, high=1.0,
-                 goal_pool=None, seed=None):
+                 goal_pool=None, seed=None, reservoir_size=20000):
         super().__init__()
         self.sim, self.max_steps, self.step_size = simulator, int(max_steps), float(step_size)
         self.low, self.high = low, high
@@ -41,10 +60,23 @@ class FoamHandGoalEnv(gym.Env):
         self._rest_tips = simulator.hand.rest_fingertips().ravel()
         self.n_simulations = 0
         self._rng = np.random.default_rng(seed)
+        self._reservoir_size = int(reservoir_size)
+        self._reservoir = self._rest = None
 
     def _solve(self, a, x0=None):
+        from .datasets import _Reservoir, _solve_warm, tendon_groups
+
+        if self._reservoir is None:
+            self._reservoir = _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
         self.n_simulations += 1
-        return self.sim.solve(a, x0=x0)
+        res, _ = _solve_warm(self.sim, np.asarray(a, float), self._reservoir, x0, np.inf)
+        self._reservoir.add(res)
+        return res
+
+    def _rest_pose(self):
+        if self._rest is None:
+            self._rest = self._solve(np.zeros(self.sim.hand.n_tendons))
+        return self._rest
 
     def _obs(self):
         tips = self._res.fingertips.ravel()
@@ -54,8 +86,11 @@ class FoamHandGoalEnv(gym.Env):
 
     def set_goal(self, goal, start=None):
         """Start an episode toward a given goal (used by DDPGHER.predict)."""
-        self._a = np.zeros(self.sim.hand.n_tendons) if start is None else np.asarray(start, float)
-        self._res = self._solve(self._a)
+        if start is None:
+            self._a, self._res = np.zeros(self.sim.hand.n_tendons), self._rest_pose()
+        else:
+            self._a = np.asarray(start, float)
+            self._res = self._solve(self._a)
         self._goal = np.asarray(goal, float).ravel()
         self._t = 0
         return self._obs()
@@ -63,10 +98,14 @@ class FoamHandGoalEnv(gym.Env):
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if seed is not None:
+            # a seeded reset starts afresh: no kept equilibria, rest solved again, so the
+            # same seed and actions give bit-identical steps (gymnasium's check)
             self._rng = np.random.default_rng(seed)
+            self._reservoir = self._rest = None
         n_t = self.sim.hand.n_tendons
         if self.goal_pool is not None:
             goal = self.goal_pool[self._rng.integers(len(self.goal_pool))]
+            self.n_simulations += 1
         else:
             goal = self._solve(self._rng.uniform(self.low, self.high, n_t)).fingertips.ravel()
         return self.set_goal(goal), {}

@@ -253,6 +253,27 @@ class Simulator:
         self.stale_fallback = True
         self._setup()
 
+    def copy(self) -> "Simulator":
+        """A new Simulator with this one's hand and settings and none of its solver
+        state (held factorisation, warm-start memory): for a second, independent user
+        of the same model, e.g. a learner that evaluates while it trains.
+
+        Example
+        -------
+        >>> import foamlab
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger(), force_tol=1e-6)
+        >>> sim.copy().force_tol
+        1e-06
+        """
+        twin = Simulator(self.hand, self.material, tendon_stiffness=self.tendon_stiffness,
+                         pin_stiffness=self.pin_stiffness, gravity=self.gravity,
+                         force_tol=self.force_tol, max_iter=self.max_iter, strict=self.strict,
+                         linear_solver=self.linear_solver)
+        for name in ("newton_ratio", "chord_ratio", "max_quasi_steps", "lbfgs_memory",
+                     "line_refine", "stale_fallback"):
+            setattr(twin, name, getattr(self, name))
+        return twin
+
     # --------------------------------------------------------------- set-up
     def _setup(self):
         hand = self.hand

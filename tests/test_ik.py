@@ -51,6 +51,35 @@ def test_learning_curve_rows_and_bad_sizes(sets):
         ik.learning_curve(train, test.fingertips, sim, ["magic"], progress=None)
 
 
+def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
+    """DDPG + HER's budgets are checkpoints of one run per seed, scored as they come;
+    a rerun keeps the rows it has and trains only for the missing ones."""
+    hand, train, test = sets
+    sim = foamlab.Simulator(hand)
+    fits = []
+    real_fit = learners.DDPGHER.fit
+    monkeypatch.setattr(learners.DDPGHER, "fit",
+                        lambda self, *a, **k: fits.append(self.total_timesteps) or real_fit(self, *a, **k))
+    rows = ik.learning_curve(train, test.fingertips[:2], sim, ["ddpg_her"], sizes=(),
+                             seeds=(0, 1), progress=None, sizes_for={"ddpg_her": [12, 24]})
+    assert fits == [24, 24]
+    assert [(r["size"], r["seed"]) for r in rows] == [(12, 0), (24, 0), (12, 1), (24, 1)]
+    assert rows[0]["samples"] < rows[1]["samples"] and rows[1]["fit_s"] > rows[0]["fit_s"] > 0
+    again = ik.learning_curve(train, test.fingertips[:2], sim, ["ddpg_her"], sizes=(), seeds=(0, 1),
+                              progress=None, done=rows[:3], sizes_for={"ddpg_her": [12, 24]})
+    assert fits == [24, 24, 24] and again[:3] == rows[:3] and len(again) == 4
+
+
+def test_compare_refuses_a_dataset_whose_activations_mean_other_contractions(tmp_path, monkeypatch):
+    train, test = tmp_path / "train.npz", tmp_path / "test.npz"
+    generate("four_finger", 10, seed=0, high=0.3, out=train, progress=False)
+    generate("four_finger", 2, seed=1, high=0.3, out=test, progress=False)
+    stretched = foamlab.hands.four_finger().with_max_contraction(0.7)
+    monkeypatch.setattr(foamlab.hands, "four_finger", lambda: stretched)
+    with pytest.raises(ValueError, match="max_contraction"):
+        ik.compare(train, test, tmp_path / "ik", ["nn"], [10], progress=None)
+
+
 def test_compare_command_writes_json_csv_png(tmp_path):
     train, test = tmp_path / "train.npz", tmp_path / "test.npz"
     generate("four_finger", 40, seed=0, high=0.4, out=train, progress=False)
@@ -100,3 +129,21 @@ def test_fit_command_stores_models_that_compare_reuses(tmp_path):
     rows = ik.compare(train, test, tmp_path / "ik", ["mlp"], [10, 20], n_seeds=2, models=models,
                       progress=None)
     assert all(r["fit_s"] > 0 for r in rows) and len(rows) == 4
+
+
+def test_seeds_run_apart_then_merge(tmp_path):
+    train, test = tmp_path / "train.npz", tmp_path / "test.npz"
+    generate("four_finger", 15, seed=0, high=0.3, out=train, progress=False)
+    generate("four_finger", 2, seed=1, high=0.3, out=test, progress=False)
+    for seed in (0, 1):
+        ik.compare(train, test, tmp_path / f"s{seed}", ["nn", "mlp"], [15], n_seeds=1, first_seed=seed,
+                   progress=None)
+    subprocess.run([sys.executable, "-m", "foamlab.ik", "merge", "--out", str(tmp_path / "all"),
+                    str(tmp_path / "s0"), str(tmp_path / "s1")], check=True, capture_output=True, timeout=300)
+    rows = json.loads((tmp_path / "all" / "results.json").read_text())["rows"]
+    assert [(r["method"], r["seed"]) for r in rows] == [("nn", 0), ("mlp", 0), ("mlp", 1)]
+    other = tmp_path / "other.npz"
+    generate("four_finger", 15, seed=2, high=0.3, out=other, progress=False)
+    ik.compare(other, test, tmp_path / "o", ["nn"], [15], n_seeds=1, progress=None)
+    with pytest.raises(ValueError, match="other data"):
+        ik.merge(tmp_path / "all", [tmp_path / "o"])

@@ -105,6 +105,39 @@ def test_ddpg_her_trains_and_predicts(finger_data):
         learners.DDPGHER().fit(train.fingertips, train.activations)
 
 
+def test_ddpg_her_checkpoint_is_the_run_of_that_length(finger_data):
+    """One run scored at checkpoints gives the curve of separate runs: the policy at
+    step 60 of a 120-step run (scored there, on another simulator) equals the policy
+    a 60-step run ends with. Fails if scoring touched training (its env or solver
+    state) or if continued learn() calls were not one run."""
+    import torch
+
+    hand, train, test = finger_data
+    kw = dict(learning_starts=20, batch_size=16, seed=3)
+    short = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=60, **kw)
+    short.fit(train.fingertips, train.activations)
+    judge = foamlab.Simulator(hand)
+    seen = {}
+
+    def score(steps, model):
+        seen[steps] = ({k: v.clone() for k, v in model.model_.actor.state_dict().items()},
+                       model.n_simulations_)
+        for a in model.predict(test.fingertips[:3]):             # rolls out, solves, as scoring does
+            judge.solve(a)
+
+    long = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=120, checkpoints=(60,), **kw)
+    long.fit(train.fingertips, train.activations, on_checkpoint=score)
+    assert sorted(seen) == [60, 120]
+    params, calls = seen[60]
+    assert calls == short.n_simulations_ and seen[120][1] > calls
+    for k, v in short.model_.actor.state_dict().items():
+        assert torch.equal(v, params[k]), k
+    assert not all(torch.equal(v, seen[120][0][k]) for k, v in params.items())
+    with pytest.raises(ValueError, match="checkpoints"):
+        learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=50, checkpoints=(80,)).fit(
+            train.fingertips, train.activations)
+
+
 def test_mlps_trained_jointly_match_mlps_trained_alone():
     rng = np.random.default_rng(0)
     X, Y = rng.random((60, 6)), rng.random((60, 3))
