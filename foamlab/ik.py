@@ -29,7 +29,8 @@ __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fi
            "merge", "summary_table", "plot_learning_curves", "METHODS", "PAPER_METHODS", "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
-#: is its budget of simulator calls, so it sits on the same axis as the others.
+#: is its budget of environment steps; its rows also record the simulator calls it
+#: used (``samples``), the axis it is drawn on beside the others.
 METHODS = {
     "nn": (lambda sim, seed, size: L.NearestNeighbor(), False),
     "ridge": (lambda sim, seed, size: L.Ridge(), False),
@@ -254,14 +255,15 @@ def _add_row(row, rows, have, on_row, progress):
 
 def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_row, progress):
     """DDPG + HER's learning curve from one run per seed: training pauses at each
-    budget of simulator calls, is scored there, and goes on (not one run per budget:
-    the curve to 100,000 calls costs 100,000 solves, not 144,400). Rows are saved as
-    they come; a rerun trains again up to the largest budget still missing."""
+    budget of environment steps, is scored there, and goes on (one run per budget
+    would cost 144,400 steps for the curve to 100,000, not 100,000). Goals come from
+    the first poses of the training set. Rows are saved as they come; a rerun trains
+    again up to the largest budget still missing."""
     budgets = sorted(set(budgets))
     make, _ = METHODS["ddpg_her"]
     model = make(simulator, seed, budgets[-1])
     model.checkpoints = tuple(budgets)
-    idx = np.nonzero(train.converged)[0][:budgets[-1]]     # unused unless training_goals
+    idx = np.nonzero(train.converged)[0][:budgets[-1]]
     clock = {"t0": time.perf_counter(), "paused": 0.0}
 
     def score(steps, learner):
@@ -334,11 +336,14 @@ def plot_learning_curves(rows, path, title=None):
     for ax, (label, shown) in zip(axes, panels):
         for name in shown:
             sizes = sorted({r["size"] for r in rows if r["method"] == name})
-            vals = [[r["mean_cm"] for r in rows if r["method"] == name and r["size"] == s]
-                    for s in sizes]
-            ax.plot(sizes, [np.mean(v) for v in vals], "o-", color=colors[name], label=name)
+            at = [[r for r in rows if r["method"] == name and r["size"] == s] for s in sizes]
+            vals = [[r["mean_cm"] for r in rs] for rs in at]
+            # DDPG + HER's size is its budget of environment steps; it is drawn at the
+            # simulator calls it used (steps, episode starts and goals drawn)
+            xs = [np.mean([r.get("samples", r["size"]) for r in rs]) for rs in at]
+            ax.plot(xs, [np.mean(v) for v in vals], "o-", color=colors[name], label=name)
             if any(len(v) > 1 for v in vals):
-                ax.fill_between(sizes, [min(v) for v in vals], [max(v) for v in vals],
+                ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals],
                                 color=colors[name], alpha=0.2)
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -490,8 +495,8 @@ def main(argv=None):
         p.add_argument("--sizes", default="100,300,1000,3000,10000,30000,100000")
         p.add_argument("--seeds", type=int, default=3, help="seeds for the stochastic methods")
     c.add_argument("--test", required=True, help="held-out dataset from another seed")
-    c.add_argument("--ddpg-sizes", default="100,300,1000,3000",
-                   help="simulator-call budgets for ddpg_her (each is that many solves)")
+    c.add_argument("--ddpg-sizes", default="100,300,1000,3000,10000,30000,100000",
+                   help="simulator-call budgets for ddpg_her: checkpoints of one run per seed")
     c.add_argument("--targets", type=int, default=None, help="use only the first N test targets")
     c.add_argument("--first-seed", type=int, default=0,
                    help="seeds are FIRST ... FIRST+SEEDS-1 (run seeds in parallel processes, then merge)")

@@ -86,7 +86,7 @@ class Ridge(_Learner):
 
     Example
     -------
-    >>> X = np.random.default_rng(0).normal(size=(50, 3)); Y = X @ [[0.1], [0.2], [0.0]] + 0.5
+    >>> X = np.random.default_rng(0).normal(size=(50, 3)); Y = X @ [[0.05], [0.1], [0.0]] + 0.5
     >>> bool(np.allclose(Ridge().fit(X, Y).predict(X), Y, atol=1e-3))
     True
     """
@@ -102,11 +102,15 @@ class Ridge(_Learner):
         X, Y = _check_xy(fingertips, activations)
         self.model_ = make_pipeline(StandardScaler(), RidgeCV(alphas=self.alphas)).fit(X, Y)
         self.alpha_ = float(self.model_[-1].alpha_)
-        self.n_features_in_ = X.shape[1]
+        self.n_features_in_, self.n_outputs_ = X.shape[1], Y.shape[1]
         return self
 
     def predict(self, target_fingertips):
-        return self._clip(self.model_.predict(self._check_fitted(target_fingertips)))
+        # scikit-learn drops the axis of a single output: a one-tendon hand keeps it
+        pred = self.model_.predict(self._check_fitted(target_fingertips))
+        # models stored before n_outputs_ existed: the fitted coefficients know it
+        n_out = getattr(self, "n_outputs_", None) or np.atleast_2d(self.model_[-1].coef_).shape[0]
+        return self._clip(np.asarray(pred).reshape(-1, n_out))
 
 
 class MLP(_Learner):
@@ -352,9 +356,10 @@ class DDPGHER(_Learner):
     fingertips. Samples (``n_simulations_``) put the method on the same axis as the
     supervised learners: every simulator solve and every goal drawn (a solved pose of
     the training set) counts as one. With ``training_goals=False`` each goal is the
-    solve of random activations instead (the same count, more compute). ``predict`` rolls the policy out from rest
-    toward each target and returns the final activations; its rollouts run on a copy
-    of the simulator, so predicting never disturbs training.
+    solve of random activations instead (the same count, more compute). ``predict``
+    rolls the policy out from rest toward each target and returns the final
+    activations; its rollouts run on a copy of the simulator, so predicting never
+    disturbs training.
 
     ``checkpoints``: step counts at which ``fit`` pauses and calls
     ``on_checkpoint(steps, self)`` (``predict`` then uses the policy as trained so

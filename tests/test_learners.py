@@ -148,3 +148,12 @@ def test_mlps_trained_jointly_match_mlps_trained_alone():
     assert not np.allclose(joint[0].predict(X), joint[1].predict(X), atol=1e-3)
     with pytest.raises(ValueError, match="epochs"):
         learners.MLP(epochs=0).fit(X, Y)
+
+
+@pytest.mark.parametrize("make", [learners.NearestNeighbor, learners.Ridge, learners.LocalLinear,
+                                  lambda: learners.MLP(epochs=2)])
+def test_a_one_tendon_hand_gets_one_column(make):
+    """scikit-learn drops the axis of a single output; predictions stay (n, n_tendons)."""
+    X = np.random.default_rng(0).normal(size=(40, 3)) * 0.01
+    Y = np.clip(X @ [[5.0], [10.0], [0.0]] + 0.5, 0, 1)
+    assert make().fit(X, Y).predict(X[:4]).shape == (4, 1)

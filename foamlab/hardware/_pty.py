@@ -74,6 +74,17 @@ class PtyDevice:
         except Exception:
             pass
 
+    def wait_for(self, predicate, timeout: float = 2.0) -> bool:
+        """Wait until ``predicate()`` holds (True) or ``timeout`` seconds pass (False).
+        Commands without a reply (a Maestro target, a Dynamixel sync write) reach the
+        emulator's thread a moment after the driver returns."""
+        end = time.monotonic() + float(timeout)
+        while not predicate():
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.002)
+        return True
+
     # ------------------------------------------------------------------ faults
     def stall(self, seconds: float):
         """Answer nothing (and read nothing) for ``seconds``: a hung device."""

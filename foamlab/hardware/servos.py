@@ -254,8 +254,8 @@ class MaestroServos(_TendonServos):
     >>> cal = TendonCalibration([6000] * 2, [7000] * 2)
     >>> with MaestroEmulator() as emu, MaestroServos(emu.port, channels=[0, 1], calibration=cal) as s:
     ...     _ = s.set_activations([0.0, 0.0])
-    ...     emu.targets[:2]
-    [6000, 6000]
+    ...     emu.wait_for(lambda: emu.targets[:2] == [6000, 6000])
+    True
     """
 
     limits = MAESTRO_LIMITS
@@ -328,8 +328,8 @@ class DynamixelServos(_TendonServos):
     >>> cal = TendonCalibration([2048] * 2, [3048] * 2)
     >>> with DynamixelEmulator(ids=[1, 2]) as emu, DynamixelServos(emu.port, ids=[1, 2], calibration=cal) as s:
     ...     _ = s.set_activations([0.0, 0.0])
-    ...     emu.goal_positions()
-    {1: 2048, 2: 2048}
+    ...     emu.wait_for(lambda: emu.goal_positions() == {1: 2048, 2: 2048})
+    True
     """
 
     limits = DYNAMIXEL_LIMITS
