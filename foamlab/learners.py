@@ -106,9 +106,9 @@ class Ridge(_Learner):
         return self
 
     def predict(self, target_fingertips):
-        # scikit-learn drops the axis of a single output: a one-tendon hand keeps it
+        # scikit-learn drops the axis of a single output (a one-tendon hand keeps it);
+        # models stored before n_outputs_ existed read it from their coefficients
         pred = self.model_.predict(self._check_fitted(target_fingertips))
-        # models stored before n_outputs_ existed: the fitted coefficients know it
         n_out = getattr(self, "n_outputs_", None) or np.atleast_2d(self.model_[-1].coef_).shape[0]
         return self._clip(np.asarray(pred).reshape(-1, n_out))
 

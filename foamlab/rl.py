@@ -5,8 +5,8 @@ fingertips of random activations, solved, or a pose drawn from a pool of solved 
 (a training set). Each action changes the activations by up to ``step_size`` per
 tendon; the simulator gives the new fingertips, warm-started like dataset generation
 from a patchwork of the equilibria this environment has already solved
-(:func:`foamlab.datasets.tendon_groups`), so a step costs about a third of a solve
-from the previous pose alone once the space is covered. Every solve is to the full
+(:func:`foamlab.datasets.tendon_groups`): on random actions a step took 49 ms from
+the previous pose alone and 20 ms once 2,000 equilibria were kept. Every solve is to the full
 tolerance: the warm start changes the time, not the answer.
 The reward is minus the mean fingertip distance in centimetres, vectorised so that
 hindsight experience replay can relabel goals (``compute_reward``).
