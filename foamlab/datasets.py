@@ -409,8 +409,9 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
 def _solve_warm(sim, a, reservoir, prev, warm_radius):
     """The first valid guess (no inverted element), then the previous equilibrium,
     then rest; returns (result, iterations spent on failed tries). Measured on 600
-    poses with contractions up to 100 %: the fitted patchwork inverts an element for 3 of 4, the nearest
-    patchwork then works for 9 of 10 of those, and this order doubled the rate."""
+    poses with contractions up to 100 %: the fitted patchwork inverts an element for
+    3 of 4, the nearest patchwork then works for 9 of 10 of those, and this order
+    doubled the rate."""
     spent = 0
     for guess in reservoir.guesses(a, warm_radius):
         try:
@@ -434,9 +435,9 @@ def _solve_warm(sim, a, reservoir, prev, warm_radius):
 def _manifest(hand_name, hand, n, seed, low, high, chunk_size, options):
     return {"format": FORMAT + "-parts", "version": FORMAT_VERSION, "hand": hand_name,
             "n_nodes": hand.n_nodes, "n_tets": hand.n_tets, "tendons": hand.tendon_names,
-            "max_contraction": hand.max_contraction.tolist(), "n": int(n), "seed": seed, "low": np.asarray(low, float).tolist(),
-            "high": np.asarray(high, float).tolist(), "chunk_size": int(chunk_size),
-            "chunking": "k-d cells", "simulator": options}
+            "max_contraction": hand.max_contraction.tolist(), "n": int(n), "seed": seed,
+            "low": np.asarray(low, float).tolist(), "high": np.asarray(high, float).tolist(),
+            "chunk_size": int(chunk_size), "chunking": "k-d cells", "simulator": options}
 
 
 def generate(hand="four_finger", n=1000, *, seed=0, low=0.0, high=1.0, out=None,

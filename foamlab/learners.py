@@ -406,7 +406,8 @@ class DDPGHER(_Learner):
         total = int(self.total_timesteps)
         stops = sorted({int(c) for c in self.checkpoints} | {total})
         if stops[0] < 1 or stops[-1] > total:
-            raise ValueError(f"checkpoints must lie in [1, total_timesteps={total}], got {sorted(self.checkpoints)}")
+            raise ValueError(f"checkpoints must lie in [1, total_timesteps={total}], "
+                             f"got {sorted(self.checkpoints)}")
         return stops
 
     def fit(self, fingertips, activations, on_checkpoint=None):

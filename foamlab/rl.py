@@ -17,6 +17,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .datasets import _Reservoir, _solve_warm, tendon_groups
+
 __all__ = ["FoamHandGoalEnv"]
 
 
@@ -64,8 +66,6 @@ class FoamHandGoalEnv(gym.Env):
         self._reservoir = self._rest = None
 
     def _solve(self, a, x0=None):
-        from .datasets import _Reservoir, _solve_warm, tendon_groups
-
         if self._reservoir is None:
             self._reservoir = _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
         self.n_simulations += 1
