@@ -230,7 +230,7 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         if name == "ddpg_her":
             _ddpg_curve(train, test_targets, simulator, seed,
                         [r[1] for r in runs if r[0] == name and r[2] == seed and r not in have],
-                        rows, have, on_row, progress)
+                        rows, have, on_row, progress, models)
             continue
         if name == "mlp" and models is not None:
             _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
@@ -253,16 +253,20 @@ def _add_row(row, rows, have, on_row, progress):
                  f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
 
 
-def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_row, progress):
+def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_row, progress,
+                models=None):
     """DDPG + HER's learning curve from one run per seed: training pauses at each
     budget of environment steps, is scored there, and goes on (one run per budget
     would cost 144,400 steps for the curve to 100,000, not 100,000). Goals come from
-    the first poses of the training set. Rows are saved as they come; a rerun trains
-    again up to the largest budget still missing."""
+    the first poses of the training set. Rows are saved as they come, and with a
+    model store the run's state too (``models/ddpg_her-seed<K>``), so a rerun goes on
+    from the last budget scored instead of from step 0."""
     budgets = sorted(set(budgets))
     make, _ = METHODS["ddpg_her"]
     model = make(simulator, seed, budgets[-1])
     model.checkpoints = tuple(budgets)
+    if models is not None:
+        model.save_dir = Path(models) / f"ddpg_her-seed{seed}"
     idx = np.nonzero(train.converged)[0][:budgets[-1]]
     clock = {"t0": time.perf_counter(), "paused": 0.0}
 

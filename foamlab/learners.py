@@ -365,7 +365,16 @@ class DDPGHER(_Learner):
     ``on_checkpoint(steps, self)`` (``predict`` then uses the policy as trained so
     far). Training is split into ``learn`` calls that continue one another, so the
     policy at a checkpoint is the one a run of that many steps ends with: one run
-    gives the whole learning curve.
+    gives the whole learning curve. The simulator forgets its solver state after each
+    checkpoint (:meth:`foamlab.Simulator.forget`), so neither scoring nor saving leaves
+    a trace in training.
+
+    ``save_dir``: a folder where ``fit`` saves the whole training state at each
+    checkpoint (:func:`foamlab.rl.save_training`, the latest kept). A fit that finds
+    there a state of the same parameters, hand and goals, saved at or before its
+    first checkpoint, continues from it instead of from step 0, and ends with the
+    policy an uninterrupted fit ends with, weight for weight (``resumed_from_`` says
+    from which step) with the same checkpoints.
 
     Parameters follow the paper's setting where it gives one; the rest are
     stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
@@ -388,11 +397,11 @@ class DDPGHER(_Learner):
 
     def __init__(self, simulator=None, total_timesteps=20000, max_steps=5, step_size=0.25,
                  n_sampled_goal=4, learning_starts=200, batch_size=256, seed=0, low=0.0, high=1.0,
-                 checkpoints=(), training_goals=True):
+                 checkpoints=(), training_goals=True, save_dir=None):
         self.simulator, self.total_timesteps, self.max_steps = simulator, total_timesteps, max_steps
         self.step_size, self.n_sampled_goal, self.learning_starts = step_size, n_sampled_goal, learning_starts
         self.batch_size, self.seed, self.low, self.high = batch_size, seed, low, high
-        self.checkpoints, self.training_goals = checkpoints, training_goals
+        self.checkpoints, self.training_goals, self.save_dir = checkpoints, training_goals, save_dir
 
     def _env(self, simulator, goal_pool=None, reservoir_size=20000):
         from .rl import FoamHandGoalEnv
@@ -414,27 +423,58 @@ class DDPGHER(_Learner):
         from stable_baselines3 import DDPG, HerReplayBuffer
         from stable_baselines3.common.noise import NormalActionNoise
 
+        from .rl import load_training, save_training
+
         X, Y = _check_xy(fingertips, activations)
         stops = self._stops()
         self.env_ = self._env(self.simulator, goal_pool=X if self.training_goals else None)
+        self.simulator.forget()
         self._rollout_env = None
-        n_t = self.env_.action_space.shape[0]
-        self.model_ = DDPG(
-            "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
-            learning_starts=self.learning_starts,
-            action_noise=NormalActionNoise(np.zeros(n_t), 0.2 * np.ones(n_t)),
-            replay_buffer_class=HerReplayBuffer,
-            replay_buffer_kwargs=dict(n_sampled_goal=self.n_sampled_goal, goal_selection_strategy="future"))
         self.n_features_in_ = X.shape[1]
-        done = 0
+        key = self._run_key(X) if self.save_dir is not None else None
+        resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[0])
+        if resumed is None:
+            n_t = self.env_.action_space.shape[0]
+            self.model_ = DDPG(
+                "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
+                learning_starts=self.learning_starts,
+                action_noise=NormalActionNoise(np.zeros(n_t), 0.2 * np.ones(n_t)),
+                replay_buffer_class=HerReplayBuffer,
+                replay_buffer_kwargs=dict(n_sampled_goal=self.n_sampled_goal, goal_selection_strategy="future"))
+            done = 0
+        else:
+            self.model_, done = resumed
+        self.resumed_from_ = done
         for stop in stops:
-            # continuing learn() calls (no reset of counters, env or noise) add up to one run
-            self.model_.learn(total_timesteps=stop - done, reset_num_timesteps=done == 0)
-            done = stop
+            trained = stop > done
+            if trained:
+                # continuing learn() calls (no reset of counters, env or noise) add up to one run
+                self.model_.learn(total_timesteps=stop - done, reset_num_timesteps=done == 0)
+                done = stop
             self.n_simulations_ = self.env_.n_simulations
+            self._rollout_env = None        # predictions at a checkpoint owe nothing to earlier ones
             if on_checkpoint is not None:
                 on_checkpoint(stop, self)
+            self.simulator.forget()
+            if trained and key is not None:
+                save_training(self.model_, self.env_, self.save_dir, stop, key)
         return self
+
+    def _run_key(self, goals):
+        """What a saved run must share with this fit to be continued by it."""
+        import hashlib
+
+        from .datasets import _hand_digest
+
+        params = {k: v for k, v in self.get_params().items()
+                  if k not in ("simulator", "total_timesteps", "checkpoints", "save_dir")}
+        goal_digest = hashlib.sha1(np.ascontiguousarray(goals).tobytes()).hexdigest() \
+            if self.training_goals else None
+        sim = self.simulator
+        physics = {"material": repr(sim.material), "force_tol": sim.force_tol,
+                   "tendon_stiffness": np.asarray(sim.tendon_stiffness, float).tolist(),
+                   "pin_stiffness": float(sim.pin_stiffness), "gravity": np.asarray(sim.gravity).tolist()}
+        return {"params": params, "hand": _hand_digest(sim.hand), "simulator": physics, "goals": goal_digest}
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)

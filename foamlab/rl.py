@@ -13,13 +13,18 @@ hindsight experience replay can relabel goals (``compute_reward``).
 """
 from __future__ import annotations
 
+import pickle
+import random
+import shutil
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from .datasets import _Reservoir, _solve_warm, tendon_groups
 
-__all__ = ["FoamHandGoalEnv"]
+__all__ = ["FoamHandGoalEnv", "save_training", "load_training"]
 
 
 class FoamHandGoalEnv(gym.Env):
@@ -121,8 +126,187 @@ class FoamHandGoalEnv(gym.Env):
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
         return obs, reward, False, self._t >= self.max_steps, {"converged": res.converged}
 
+    def get_state(self) -> dict:
+        """Everything a continued run needs from this environment: its random state,
+        the kept equilibria, the episode so far and the simulation count (picklable).
+        With :meth:`set_state` on a new environment (and ``Simulator.forget`` on the
+        old one's simulator) both go on bit for bit alike.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> env = FoamHandGoalEnv(sim, seed=0)
+        >>> _ = env.reset()
+        >>> twin = FoamHandGoalEnv(sim.copy())
+        >>> twin.set_state(env.get_state())
+        >>> sim.forget()
+        >>> a, b = env.step(np.full(10, 0.5)), twin.step(np.full(10, 0.5))
+        >>> bool(np.array_equal(a[0]["achieved_goal"], b[0]["achieved_goal"]))
+        True
+        """
+        r = self._reservoir
+        kept = None if r is None else {"count": r.count, "next": r._next,
+                                       "keys": r.keys[:r.count].copy(), "X": r.X[:r.count].copy()}
+        episode = {k: getattr(self, k, None) for k in ("_a", "_res", "_goal", "_t")}
+        return {"rng": self._rng.bit_generator.state, "n_simulations": self.n_simulations,
+                "reservoir": kept, "rest": self._rest, "episode": episode}
+
+    def set_state(self, state: dict):
+        """Continue from :meth:`get_state` of an environment on the same hand (this
+        environment's simulator forgets its solver state)."""
+        self._rng = np.random.default_rng()
+        self._rng.bit_generator.state = state["rng"]
+        self.n_simulations, self._rest = state["n_simulations"], state["rest"]
+        self._reservoir = None
+        kept = state["reservoir"]
+        if kept is not None:
+            self._reservoir = r = _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
+            if kept["X"].shape[1:] != r.X.shape[1:] or len(kept["X"]) > r.size:
+                raise ValueError(f"the saved environment state is of another hand or reservoir size "
+                                 f"({kept['X'].shape[1]} nodes, {len(kept['X'])} kept; this environment: "
+                                 f"{r.X.shape[1]} nodes, up to {r.size})")
+            r.keys[:kept["count"]], r.X[:kept["count"]] = kept["keys"], kept["X"]
+            r.count, r._next = kept["count"], kept["next"]
+        for k, v in state["episode"].items():
+            setattr(self, k, v)
+        self.sim.forget()               # tendon_groups solved on it
+
     def compute_reward(self, achieved_goal, desired_goal, info):
         """Minus the mean fingertip distance in cm; works on batches of goals."""
         d = np.asarray(achieved_goal, float) - np.asarray(desired_goal, float)
         d = d.reshape(d.shape[:-1] + (-1, 3))
         return -100.0 * np.linalg.norm(d, axis=-1).mean(axis=-1)
+
+
+# ------------------------------------------------------------ resumable training
+TRAINING_FORMAT = "foamlab-ddpg-her-training"
+_MONITOR_STATE = ("rewards", "needs_reset", "episode_returns", "episode_lengths", "episode_times",
+                  "total_steps")
+
+
+def _saved_steps(folder):
+    folder = Path(folder)
+    found = [(int(p.name[5:]), p) for p in folder.glob("step-*") if p.name[5:].isdigit()] \
+        if folder.is_dir() else []
+    return sorted(found)
+
+
+def _buffer_state(buf):
+    """The filled part of a (HER) replay buffer: every array indexed by buffer slot,
+    cut to the slots in use, plus the write position (a full pickle would write all
+    ``buffer_size`` slots, a million by default)."""
+    n = buf.buffer_size if buf.full else buf.pos
+    out = {"pos": buf.pos, "full": buf.full}
+    for name, value in vars(buf).items():
+        if isinstance(value, np.ndarray) and value.ndim and len(value) == buf.buffer_size:
+            out[name] = value[:n].copy()
+        elif isinstance(value, dict) and value and all(
+                isinstance(v, np.ndarray) and v.ndim and len(v) == buf.buffer_size for v in value.values()):
+            out[name] = {k: v[:n].copy() for k, v in value.items()}
+        elif name == "_current_ep_start":
+            out[name] = np.array(value)
+    return out
+
+
+def _restore_buffer(buf, state):
+    for name, value in state.items():
+        held = getattr(buf, name, None)
+        if isinstance(value, dict):
+            for k, v in value.items():
+                held[k][:len(v)] = v
+        elif name != "_current_ep_start" and isinstance(held, np.ndarray) and held.ndim \
+                and len(held) == buf.buffer_size:
+            held[:len(value)] = value
+        else:
+            setattr(buf, name, value)
+
+
+def _monitor(model):
+    from stable_baselines3.common.monitor import Monitor
+
+    env = model.get_env().envs[0]
+    return env if isinstance(env, Monitor) else None
+
+
+def save_training(model, env, folder, steps, key):
+    """Save a DDPG + HER run after ``steps`` environment steps so that
+    :func:`load_training` can continue it bit for bit: the model (policy, target
+    networks, optimisers, counters, last observation), the filled part of the replay
+    buffer, the environment's state (:meth:`FoamHandGoalEnv.get_state`) and every
+    random generator the run draws from. ``key`` (any picklable value, e.g. the
+    run's parameters) must match at loading. The folder keeps one state per run:
+    older ones are removed once the new one is complete, so an interruption while
+    saving leaves the previous state intact. On the four-finger hand a state takes
+    ~300 MB, most of it the environment's kept equilibria.
+
+    Example
+    -------
+    See :class:`foamlab.learners.DDPGHER` (``save_dir``), which calls this at each
+    checkpoint.
+    """
+    import torch
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    partial = folder / f".step-{steps:09d}.partial"
+    shutil.rmtree(partial, ignore_errors=True)
+    partial.mkdir()
+    model.save(partial / "model.zip")
+    monitor = _monitor(model)
+    rngs = {"numpy": np.random.get_state(), "python": random.getstate(), "torch": torch.get_rng_state(),
+            "action_space": model.action_space.np_random.bit_generator.state}
+    if torch.cuda.is_available():
+        rngs["cuda"] = torch.cuda.get_rng_state_all()
+    state = {"format": TRAINING_FORMAT, "version": 1, "steps": int(steps), "key": key,
+             "env": env.get_state(), "buffer": _buffer_state(model.replay_buffer), "random": rngs,
+             "monitor": None if monitor is None else {k: getattr(monitor, k) for k in _MONITOR_STATE}}
+    with open(partial / "state.pkl", "wb") as f:
+        pickle.dump(state, f, protocol=pickle.HIGHEST_PROTOCOL)
+    final = folder / f"step-{steps:09d}"
+    shutil.rmtree(final, ignore_errors=True)
+    partial.rename(final)
+    for old_steps, old in _saved_steps(folder):
+        if old_steps < steps:               # a later one stays: it may be of use to a rerun
+            shutil.rmtree(old)
+    return final
+
+
+def load_training(folder, env, key, max_steps):
+    """Continue a run saved by :func:`save_training`: returns ``(model, steps)`` for the
+    latest state in ``folder`` saved at or before ``max_steps``, on ``env`` (a new
+    :class:`FoamHandGoalEnv` on the same hand), or None if there is none. Raises
+    ValueError if the folder holds a run of another ``key``."""
+    import torch
+    from stable_baselines3 import DDPG
+
+    found = [(s, p) for s, p in _saved_steps(folder) if (p / "state.pkl").exists()]
+    for steps, path in reversed(found):
+        with open(path / "state.pkl", "rb") as f:
+            state = pickle.load(f)
+        if state.get("format") != TRAINING_FORMAT:
+            raise ValueError(f"{path} is not a saved DDPG + HER run")
+        if state["key"] != key:
+            raise ValueError(f"{folder} holds the training state of another run (other parameters, "
+                             f"hand or goals): give another save folder, or delete it to train afresh")
+        if steps > max_steps:
+            continue
+        model = DDPG.load(path / "model.zip", env=env, force_reset=False)
+        _restore_buffer(model.replay_buffer, state["buffer"])
+        venv = model.get_env()
+        if hasattr(venv, "_reset_seeds"):
+            venv._reset_seeds()             # load seeded the next reset; the saved run had used its seed
+        monitor = _monitor(model)
+        if monitor is not None and state["monitor"] is not None:
+            for k, v in state["monitor"].items():
+                setattr(monitor, k, v)
+        env.set_state(state["env"])
+        rngs = state["random"]
+        np.random.set_state(rngs["numpy"])
+        random.setstate(rngs["python"])
+        torch.set_rng_state(rngs["torch"])
+        model.action_space.np_random.bit_generator.state = rngs["action_space"]
+        if "cuda" in rngs and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(rngs["cuda"])
+        return model, steps
+    return None

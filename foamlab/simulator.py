@@ -320,6 +320,26 @@ class Simulator:
         # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
         self._factor = _FACTORS[self.linear_solver](self._pattern)
         self._spare = _FACTORS[self.linear_solver](self._pattern)
+        self.forget()
+
+    def forget(self):
+        """Drop what earlier solves left for later ones (the factorised Hessian and
+        quasi-Newton memory a warm start reuses): the next solve runs as on a new
+        Simulator. Answers agree to the tolerance either way; forgetting makes them
+        agree bit for bit, e.g. for a training run continued from a saved state.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> first = sim.solve(np.full(10, 0.3))
+        >>> guess = first.x + 1e-4
+        >>> sim.forget()
+        >>> a = sim.solve(np.full(10, 0.31), x0=guess).x
+        >>> b = sim.copy().solve(np.full(10, 0.31), x0=guess).x
+        >>> bool(np.array_equal(a, b))
+        True
+        """
         self._factor_valid = False   # does self._factor hold a recent positive definite Hessian?
         self._factor_owner = None    # the SolveResult whose solve left self._factor
         self._memory = None          # quasi-Newton curvature pairs on top of self._factor

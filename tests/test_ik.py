@@ -70,6 +70,35 @@ def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
     assert fits == [24, 24, 24] and again[:3] == rows[:3] and len(again) == 4
 
 
+def test_ddpg_curve_goes_on_from_the_saved_run_after_an_interruption(sets, tmp_path, monkeypatch):
+    """With a model store, an interrupted DDPG + HER curve continues from the state
+    saved at the last budget scored, and scores the next budget exactly as the
+    uninterrupted run did."""
+    hand, train, test = sets
+    fitted = []
+    real_fit = learners.DDPGHER.fit
+    monkeypatch.setattr(learners.DDPGHER, "fit",
+                        lambda self, *a, **k: fitted.append(self) or real_fit(self, *a, **k))
+    sim = foamlab.Simulator(hand)
+    store = ik.open_model_store(tmp_path / "models", train)
+    seen = []
+
+    def interrupt_at_second_row(rows):
+        seen[:] = [dict(r) for r in rows]
+        if len(rows) == 2:
+            raise KeyboardInterrupt       # as if stopped before the row and state were saved
+
+    args = (train, test.fingertips[:2], sim, ["ddpg_her"])
+    kw = dict(sizes=(), seeds=(0,), progress=None, models=store, sizes_for={"ddpg_her": [12, 24]})
+    with pytest.raises(KeyboardInterrupt):
+        ik.learning_curve(*args, on_row=interrupt_at_second_row, **kw)
+    assert [p.name for p in (store / "ddpg_her-seed0").iterdir()] == ["step-000000012"]
+    again = ik.learning_curve(*args, done=seen[:1], **kw)
+    assert [r["size"] for r in again] == [12, 24] and fitted[-1].resumed_from_ == 12
+    for k in ("mean_mm", "median_mm", "p95_mm", "samples"):
+        assert again[1][k] == seen[1][k], k
+
+
 def test_compare_refuses_a_dataset_whose_activations_mean_other_contractions(tmp_path, monkeypatch):
     train, test = tmp_path / "train.npz", tmp_path / "test.npz"
     generate("four_finger", 10, seed=0, high=0.3, out=train, progress=False)

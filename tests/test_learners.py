@@ -138,6 +138,34 @@ def test_ddpg_her_checkpoint_is_the_run_of_that_length(finger_data):
             train.fingertips, train.activations)
 
 
+def test_ddpg_her_continues_a_saved_run_weight_for_weight(finger_data, tmp_path):
+    """A fit stopped after its first checkpoint and continued by a new learner (new
+    simulator, same save folder) ends where one uninterrupted fit ends, weight for
+    weight, whether the stop falls before learning starts or mid-episode (episodes
+    are 5 steps). Fails if any part of the state (networks, optimisers, replay buffer,
+    environment, random generators) were not carried over."""
+    import torch
+
+    hand, train, test = finger_data
+    kw = dict(learning_starts=20, batch_size=16, seed=3)
+    fit = lambda model: model.fit(train.fingertips, train.activations)
+    for cut in (12, 33):
+        whole = fit(learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=60, checkpoints=(cut,), **kw))
+        folder = tmp_path / f"cut{cut}"
+        first = fit(learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=cut, save_dir=folder, **kw))
+        assert first.resumed_from_ == 0 and (folder / f"step-{cut:09d}" / "state.pkl").exists()
+        rest = fit(learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=60, save_dir=folder, **kw))
+        assert rest.resumed_from_ == cut and rest.model_.num_timesteps == 60
+        assert rest.n_simulations_ == whole.n_simulations_
+        for net in ("actor", "critic", "actor_target", "critic_target"):
+            ours = getattr(rest.model_, net).state_dict()
+            for k, v in getattr(whole.model_, net).state_dict().items():
+                assert torch.equal(v, ours[k]), (cut, net, k)
+        assert sorted(p.name for p in folder.iterdir()) == ["step-000000060"]   # the latest kept
+    with pytest.raises(ValueError, match="another run"):
+        fit(learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=90, save_dir=folder, **{**kw, "seed": 4}))
+
+
 def test_mlps_trained_jointly_match_mlps_trained_alone():
     rng = np.random.default_rng(0)
     X, Y = rng.random((60, 6)), rng.random((60, 3))
