@@ -223,7 +223,8 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     have = {_row_key(r) for r in rows}
     runs = list(_runs(methods, sizes, seeds, sizes_for))
     for name, size, _ in runs:
-        _training_rows(train, size)                      # check every size up front
+        if name != "ddpg_her":                           # its sizes are steps, not poses
+            _training_rows(train, size)                  # check every size up front
     for name, size, seed in runs:
         if (name, size, seed) in have:
             continue
@@ -258,9 +259,10 @@ def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_ro
     """DDPG + HER's learning curve from one run per seed: training pauses at each
     budget of environment steps, is scored there, and goes on (one run per budget
     would cost 144,400 steps for the curve to 100,000, not 100,000). Goals come from
-    the first poses of the training set. Rows are saved as they come, and with a
-    model store the run's state too (``models/ddpg_her-seed<K>``), so a rerun goes on
-    from the last budget scored instead of from step 0."""
+    the first poses of the training set (as many as the largest budget, or all).
+    Rows are saved as they come, and with a model store the run's state too
+    (``models/ddpg_her-seed<K>``), so a rerun goes on from the last budget scored
+    instead of from step 0."""
     budgets = sorted(set(budgets))
     make, _ = METHODS["ddpg_her"]
     model = make(simulator, seed, budgets[-1])

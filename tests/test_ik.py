@@ -70,6 +70,15 @@ def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
     assert fits == [24, 24, 24] and again[:3] == rows[:3] and len(again) == 4
 
 
+def test_ddpg_budgets_are_steps_not_poses(sets):
+    """A step budget larger than the training set is a longer run over the same goals,
+    not a training size that does not exist."""
+    hand, train, test = sets
+    rows = ik.learning_curve(train, test.fingertips[:2], foamlab.Simulator(hand), ["ddpg_her"], sizes=(),
+                             seeds=(0,), progress=None, sizes_for={"ddpg_her": [len(train.converged) + 10]})
+    assert rows[0]["size"] == 210 and rows[0]["samples"] >= 210
+
+
 def test_ddpg_curve_goes_on_from_the_saved_run_after_an_interruption(sets, tmp_path, monkeypatch):
     """With a model store, an interrupted DDPG + HER curve continues from the state
     saved at the last budget scored, and scores the next budget exactly as the
