@@ -372,9 +372,9 @@ class DDPGHER(_Learner):
     ``save_dir``: a folder where ``fit`` saves the whole training state at each
     checkpoint (:func:`foamlab.rl.save_training`, the latest kept). A fit that finds
     there a state of the same parameters, hand and goals, saved at or before its
-    first checkpoint, continues from it instead of from step 0, and ends with the
-    policy an uninterrupted fit ends with, weight for weight (``resumed_from_`` says
-    from which step) with the same checkpoints.
+    first checkpoint, continues from it instead of from step 0 (``resumed_from_``
+    says from which step) and ends with the policy that an uninterrupted fit with the
+    same checkpoints ends with, weight for weight.
 
     Parameters follow the paper's setting where it gives one; the rest are
     stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
