@@ -230,7 +230,7 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
             continue
         if name == "ddpg_her":
             _ddpg_curve(train, test_targets, simulator, seed,
-                        [r[1] for r in runs if r[0] == name and r[2] == seed and r not in have],
+                        [r[1] for r in runs if r[0] == name and r[2] == seed],
                         rows, have, on_row, progress, models)
             continue
         if name == "mlp" and models is not None:
@@ -262,7 +262,7 @@ def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_ro
     the first poses of the training set (as many as the largest budget, or all).
     Rows are saved as they come, and with a model store the run's state too
     (``models/ddpg_her-seed<K>``), so a rerun goes on from the last budget scored
-    instead of from step 0."""
+    instead of from step 0. Budgets with a row are not scored again."""
     budgets = sorted(set(budgets))
     make, _ = METHODS["ddpg_her"]
     model = make(simulator, seed, budgets[-1])
@@ -271,16 +271,24 @@ def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_ro
         model.save_dir = Path(models) / f"ddpg_her-seed{seed}"
     idx = np.nonzero(train.converged)[0][:budgets[-1]]
     clock = {"t0": time.perf_counter(), "paused": 0.0}
+    fit_s = {r["size"]: r["fit_s"] for r in rows if r["method"] == "ddpg_her" and r["seed"] == seed}
 
     def score(steps, learner):
+        if ("ddpg_her", steps, seed) in have:
+            return
         t = time.perf_counter()
         row = evaluate(learner, simulator, test_targets, "ddpg_her")
-        row.update(size=steps, seed=seed, fit_s=t - clock["t0"] - clock["paused"],
-                   samples=int(learner.n_simulations_))
+        # training time to this budget: a resumed run adds the time to the budget it resumed at
+        row.update(size=steps, seed=seed, samples=int(learner.n_simulations_),
+                   fit_s=fit_s.get(learner.resumed_from_, 0.0) + t - clock["t0"] - clock["paused"])
         _add_row(row, rows, have, on_row, progress)
         clock["paused"] += time.perf_counter() - t
 
     model.fit(train.fingertips[idx], train.activations[idx], on_checkpoint=score)
+    left = [b for b in budgets if ("ddpg_her", b, seed) not in have]
+    if left:
+        raise RuntimeError(f"DDPG + HER seed {seed}: budgets {left} have no row, but the run saved in "
+                           f"{model.save_dir} is already past them; delete that folder to train them again")
 
 
 def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=print):

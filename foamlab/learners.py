@@ -371,10 +371,10 @@ class DDPGHER(_Learner):
 
     ``save_dir``: a folder where ``fit`` saves the whole training state at each
     checkpoint (:func:`foamlab.rl.save_training`, the latest kept). A fit that finds
-    there a state of the same parameters, hand and goals, saved at or before its
-    first checkpoint, continues from it instead of from step 0 (``resumed_from_``
-    says from which step) and ends with the policy that an uninterrupted fit with the
-    same checkpoints ends with, weight for weight.
+    there a state of the same parameters, hand and goals continues from it instead of
+    from step 0 (``resumed_from_`` says from which step; checkpoints before it are
+    not called back) and ends with the policy that an uninterrupted fit with the same
+    checkpoints ends with, weight for weight.
 
     Parameters follow the paper's setting where it gives one; the rest are
     stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
@@ -432,7 +432,7 @@ class DDPGHER(_Learner):
         self._rollout_env = None
         self.n_features_in_ = X.shape[1]
         key = self._run_key(X) if self.save_dir is not None else None
-        resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[0])
+        resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[-1])
         if resumed is None:
             n_t = self.env_.action_space.shape[0]
             self.model_ = DDPG(
@@ -445,7 +445,7 @@ class DDPGHER(_Learner):
         else:
             self.model_, done = resumed
         self.resumed_from_ = done
-        for stop in stops:
+        for stop in (s for s in stops if s >= done):
             trained = stop > done
             if trained:
                 # continuing learn() calls (no reset of counters, env or noise) add up to one run

@@ -106,6 +106,9 @@ def test_ddpg_curve_goes_on_from_the_saved_run_after_an_interruption(sets, tmp_p
     assert [r["size"] for r in again] == [12, 24] and fitted[-1].resumed_from_ == 12
     for k in ("mean_mm", "median_mm", "p95_mm", "samples"):
         assert again[1][k] == seen[1][k], k
+    assert again[1]["fit_s"] > again[0]["fit_s"]         # counts the training before the stop
+    with pytest.raises(RuntimeError, match="delete that folder"):   # row 12 lost, run past it
+        ik.learning_curve(*args, done=again[1:], **kw)
 
 
 def test_compare_refuses_a_dataset_whose_activations_mean_other_contractions(tmp_path, monkeypatch):
