@@ -510,7 +510,7 @@ def main(argv=None):
         p.add_argument("--seeds", type=int, default=3, help="seeds for the stochastic methods")
     c.add_argument("--test", required=True, help="held-out dataset from another seed")
     c.add_argument("--ddpg-sizes", default="100,300,1000,3000,10000,30000,100000",
-                   help="simulator-call budgets for ddpg_her: checkpoints of one run per seed")
+                   help="environment-step budgets for ddpg_her: checkpoints of one run per seed")
     c.add_argument("--targets", type=int, default=None, help="use only the first N test targets")
     c.add_argument("--first-seed", type=int, default=0,
                    help="seeds are FIRST ... FIRST+SEEDS-1 (run seeds in parallel processes, then merge)")

@@ -429,7 +429,6 @@ class DDPGHER(_Learner):
         stops = self._stops()
         self.env_ = self._env(self.simulator, goal_pool=X if self.training_goals else None)
         self.simulator.forget()
-        self._rollout_env = None
         self.n_features_in_ = X.shape[1]
         key = self._run_key(X) if self.save_dir is not None else None
         resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[-1])

@@ -70,9 +70,12 @@ class FoamHandGoalEnv(gym.Env):
         self._reservoir_size = int(reservoir_size)
         self._reservoir = self._rest = None
 
+    def _new_reservoir(self):
+        return _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
+
     def _solve(self, a, x0=None):
         if self._reservoir is None:
-            self._reservoir = _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
+            self._reservoir = self._new_reservoir()
         self.n_simulations += 1
         res, _ = _solve_warm(self.sim, np.asarray(a, float), self._reservoir, x0, np.inf)
         self._reservoir.add(res)
@@ -161,7 +164,7 @@ class FoamHandGoalEnv(gym.Env):
         self._reservoir = None
         kept = state["reservoir"]
         if kept is not None:
-            self._reservoir = r = _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
+            self._reservoir = r = self._new_reservoir()
             if kept["X"].shape[1:] != r.X.shape[1:] or len(kept["X"]) > r.size:
                 raise ValueError(f"the saved environment state is of another hand or reservoir size "
                                  f"({kept['X'].shape[1]} nodes, {len(kept['X'])} kept; this environment: "
