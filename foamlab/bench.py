@@ -1,4 +1,4 @@
-"""Benchmark of the equilibrium solver on the four-finger hand.
+"""Benchmark of the equilibrium solver on the four-finger hand (or another: --hand).
 
     python -m foamlab.bench                 # full run (about a minute)
     python -m foamlab.bench --quick         # a smoke run
@@ -120,9 +120,11 @@ def _time_breakdown(sim, a, repeats=20):
 
 
 def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver="cholmod",
-                  n_dataset=2000):
-    """Run the benchmark and return its figures as a dict (times in ms)."""
-    hand = hands.four_finger()
+                  n_dataset=2000, hand="four_finger"):
+    """Run the benchmark on a hand (a name, file or Hand) and return its figures as a
+    dict (times in ms)."""
+    hand = hands.get(hand)
+    hand_name = hand.metadata.get("name", "hand")
     sim = Simulator(hand, linear_solver=linear_solver)
     rng = np.random.default_rng(seed)
     sim.solve(rng.uniform(0, 1, hand.n_tendons))              # compile the kernels
@@ -163,7 +165,8 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
         bi_step.append(its)
     ms = lambda v: float(np.median(v) * 1e3)
     out = {
-        "hand": f"four_finger: {hand.n_nodes} nodes, {hand.n_tets} tets, {3 * hand.n_nodes} unknowns",
+        "hand": f"{hand_name}: {hand.n_nodes} nodes, {hand.n_tets} tets, {3 * hand.n_nodes} unknowns",
+        "n_nodes": hand.n_nodes, "n_tendons": hand.n_tendons,
         "machine": f"{platform.processor() or platform.machine()}, python {platform.python_version()}",
         "linear_solver": linear_solver,
         "solve_from_rest_ms": ms(t_rest), "solve_from_rest_iterations": float(np.median(it_rest)),
@@ -175,18 +178,19 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
     }
     out["speedup_solve_from_rest"] = out["baseline_solve_from_rest_ms"] / out["solve_from_rest_ms"]
     out["speedup_slider_step"] = out["baseline_slider_step_ms"] / out["slider_step_ms"]
+    out["slider_step_us_per_node"] = out["slider_step_ms"] * 1e3 / hand.n_nodes
     out["one_iteration"] = _time_breakdown(sim, targets[0])
     if n_dataset:
-        out.update(_dataset_rate(n_dataset, seed, linear_solver))
+        out.update(_dataset_rate(n_dataset, seed, linear_solver, hand))
     return out
 
 
-def _dataset_rate(n, seed, linear_solver):
+def _dataset_rate(n, seed, linear_solver, hand="four_finger"):
     from . import datasets
 
     datasets._RESERVOIRS.clear()            # start empty, as a fresh worker does
     t0 = time.perf_counter()
-    ds = datasets.generate("four_finger", n, seed=seed, progress=False,
+    ds = datasets.generate(hand, n, seed=seed, progress=False,
                            simulator_options={"linear_solver": linear_solver})
     seconds = time.perf_counter() - t0
     return {"dataset_poses": n, "dataset_poses_per_second": n / seconds,
@@ -280,6 +284,8 @@ def main(argv=None):
     parser.add_argument("--steps", type=int, default=100, help="slider steps")
     parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--hand", default="four_finger",
+                        help="a shipped hand (foamlab.hands.available()) or a hand file")
     parser.add_argument("--linear-solver", default="cholmod", choices=["cholmod", "qdldl"])
     parser.add_argument("--dataset", type=int, default=2000,
                         help="poses of dataset generation to time (0: skip)")
@@ -291,7 +297,7 @@ def main(argv=None):
     if args.quick:
         args.solves, args.steps, args.baseline, args.dataset = 3, 5, 1, min(args.dataset, 60)
     r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver,
-                      args.dataset)
+                      args.dataset, args.hand)
     r.update(view_figures())
     if args.browser:
         r.update(browser_figures())
@@ -302,7 +308,7 @@ def main(argv=None):
     print(f"{'  iterations (factorisations)':30s}{r['solve_from_rest_iterations']:6.0f} ({r['solve_from_rest_factorizations']:3.0f})"
           f"{r['baseline_solve_from_rest_iterations']:7.0f} ({r['baseline_solve_from_rest_iterations']:3.0f})")
     print(f"{'slider step, median':30s}{r['slider_step_ms']:10.1f}ms{r['baseline_slider_step_ms']:10.1f}ms"
-          f"{r['speedup_slider_step']:9.1f}x")
+          f"{r['speedup_slider_step']:9.1f}x   ({r['slider_step_us_per_node']:.1f} us per node)")
     print(f"{'  iterations (factorisations)':30s}{r['slider_step_iterations']:6.0f} ({r['slider_step_factorizations']:3.0f})"
           f"{r['baseline_slider_step_iterations']:7.0f} ({r['baseline_slider_step_iterations']:3.0f})")
     print("  (foamlab's iterations include quasi-Newton steps on a reused factorisation;")

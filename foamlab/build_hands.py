@@ -1,29 +1,61 @@
-"""Command line: rebuild the shipped hand meshes.
+"""Command line: rebuild the shipped hand meshes (each a hand file in data/, and for the
+procedural hands also their surface as STL).
 
-    python -m foamlab.build_hands --out data/four_finger.json
+    python -m foamlab.build_hands                          # the four-finger hand
+    python -m foamlab.build_hands --hand anthropomorphic   # gripper, three_finger, or all
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+from pathlib import Path
 
 from .hands import DATA_DIR, build_four_finger
+
+HANDS = ("four_finger", "anthropomorphic", "gripper", "three_finger")
+
+
+def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False):
+    """Build one shipped hand and save it (and its surface); returns the saved path."""
+    out = Path(out) if out else DATA_DIR / f"{name}.json"
+    options = {k: v for k, v in (("max_volume", max_volume), ("edge_length", edge_length)) if v is not None}
+    if name == "four_finger":
+        hand = build_four_finger(**options, open_slivers=open_slivers)
+    else:
+        if open_slivers:
+            raise ValueError("--open-slivers applies to the four-finger hand only")
+        module = importlib.import_module(f"foamlab.{name}")
+        hand = module.build(**options)
+        stl = out.with_suffix(".stl")
+        module.surface(hand.metadata["edge_length"]).export(stl)
+        print(f"surface -> {stl}")
+    path = hand.save(out)
+    print(f"{hand} -> {path}")
+    print(hand.metadata["mesh_quality"])
+    for tendon, nodes in hand.tendons.items():
+        print(f"  {tendon}: {len(nodes)} nodes")
+    return path
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m foamlab.build_hands",
-                                     description="Build the four-finger hand mesh and save it.")
-    parser.add_argument("--out", default=str(DATA_DIR / "four_finger.json"))
-    parser.add_argument("--max-volume", type=float, default=2e-7, help="largest tet volume, m^3")
-    parser.add_argument("--edge-length", type=float, default=0.03, help="surface edge length, m")
+                                     description="Build a shipped hand's mesh and routing and save it.")
+    parser.add_argument("--hand", choices=HANDS + ("all",), default="four_finger")
+    parser.add_argument("--out", default=None, help="hand file (default: data/<hand>.json)")
+    parser.add_argument("--max-volume", type=float, default=None, help="largest tet volume, m^3")
+    parser.add_argument("--edge-length", type=float, default=None, help="surface edge length, m")
     parser.add_argument("--open-slivers", action="store_true",
-                        help="move nodes to open TetGen's slivers (not how the shipped hand was made)")
+                        help="four_finger: move nodes to open TetGen's slivers (not how the shipped hand "
+                             "was made)")
     args = parser.parse_args(argv)
-    hand = build_four_finger(args.max_volume, args.edge_length, open_slivers=args.open_slivers)
-    path = hand.save(args.out)
-    print(f"{hand} -> {path}")
-    print(hand.metadata["mesh_quality"])
-    for name, p in hand.tendons.items():
-        print(f"  {name}: {len(p)} nodes")
+    names = HANDS if args.hand == "all" else (args.hand,)
+    if args.out and len(names) > 1:
+        parser.error("--out names one file: build one hand at a time with it")
+    try:
+        for name in names:
+            build(name, args.out, args.max_volume, args.edge_length, args.open_slivers)
+    except ValueError as err:
+        parser.error(str(err))
 
 
 if __name__ == "__main__":

@@ -1,10 +1,15 @@
-"""Hand models: the paper's four-finger validation hand, built procedurally.
+"""Hand models, built procedurally: the paper's four-finger validation hand, an
+anthropomorphic hand with an opposable thumb, a gripper and a three-finger hand; and
+your own hand from a scanned surface (:func:`from_surface`).
 
 :func:`four_finger` loads the shipped mesh from ``data/four_finger.json``;
 :func:`build_four_finger` rebuilds it from scratch (surface with manifold3d,
-tets with TetGen, tendons snapped to surface nodes), which is how that file was made:
+tets with TetGen, tendons snapped to surface nodes), which is how that file was made.
+:func:`anthropomorphic` loads ``data/anthropomorphic.json``, built by
+:func:`foamlab.anthropomorphic.build` (smooth SDF surface, TetGen, a skin routing):
 
-    python -m foamlab.build_hands --out data/four_finger.json
+    python -m foamlab.build_hands --hand four_finger
+    python -m foamlab.build_hands --hand anthropomorphic     # also gripper, three_finger, all
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import trimesh
 from .hand import Hand, boundary_faces
 from .meshing import tetrahedralize
 
-__all__ = ["four_finger", "build_four_finger", "four_finger_surface", "route_tendon", "available", "get",
+__all__ = ["four_finger", "anthropomorphic", "gripper", "three_finger", "from_surface", "assemble", "build_four_finger", "four_finger_surface", "route_tendon", "available", "get",
            "DATA_DIR"]
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
@@ -159,6 +164,57 @@ def build_four_finger(max_volume: float = 2e-7, edge_length: float = 0.03, open_
                                                         for n, (dx, dy) in FINGER_DIRECTIONS.items()}})
 
 
+def assemble(name, surface, fingers, route, *, max_volume, min_ratio=1.5, min_dihedral=12.0,
+             tip_radius=None, tip_points=None, description="", built_by="", **metadata) -> Hand:
+    """A procedural hand from its surface: TetGen mesh, the wrist or base face (z = 0)
+    pinned, fingertips, and a routing designed on the skin.
+
+    ``fingers`` is {name: (base, axis, palm side, length)} (m, unit vectors): each
+    fingertip is the set of surface nodes within 4 mm of base + length * axis along the
+    axis and within 15 mm of it (or, with ``tip_radius``, within that distance of that
+    point, or of ``tip_points[name]``); the axes and palm sides go into the hand file as its
+    finger frames (:mod:`foamlab.anatomy`). ``route(routing)`` adds the tendons to an
+    empty :class:`foamlab.routing.Routing` of the mesh. How the anthropomorphic hand,
+    the gripper and the three-finger hand are built."""
+    from .routing import Routing
+
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        # slivers on the curved skin that cannot be opened: recorded in the hand file instead
+        warnings.simplefilter("always", UserWarning)
+        nodes, tets, quality = tetrahedralize(surface, max_volume=max_volume, min_ratio=min_ratio,
+                                              min_dihedral=min_dihedral)
+    on_skin = _surface_nodes(nodes, tets)
+    pins = np.nonzero(nodes[:, 2] < 1e-6)[0]
+    if pins.size < 3:
+        raise ValueError(f"the {name} surface has no flat face at z = 0 to pin")
+    tips = {}
+    for finger, (base, axis, _palm, length) in fingers.items():
+        rel = nodes[on_skin] - base
+        if tip_radius is not None:
+            point = (tip_points or {}).get(finger, np.asarray(base) + length * np.asarray(axis))
+            tips[finger] = on_skin[np.linalg.norm(nodes[on_skin] - point, axis=1) <= tip_radius]
+        else:
+            along = rel @ axis
+            off_axis = np.linalg.norm(rel - along[:, None] * axis, axis=1)
+            tips[finger] = on_skin[(along > length - 0.004) & (off_axis < 0.015)]
+        if tips[finger].size == 0:
+            raise ValueError(f"no surface node near the tip of {finger} (check its base, axis and length)")
+    bare = Hand.from_arrays(nodes, tets, pins=pins, tendons={"_": pins[:2]}, fingertips=tips)
+    routing = Routing(bare.nodes, bare.faces, bare.tets)
+    route(routing)
+    frames = {f: {"axis": [float(v) for v in axis], "palm": [float(v) for v in palm]}
+              for f, (_base, axis, palm, _length) in fingers.items()}
+    info = {"name": name, "description": description, "units": "m", "built_by": built_by,
+            "max_volume": max_volume, "min_ratio": min_ratio, **metadata,
+            "mesh_quality": str(quality), "finger_frames": frames}
+    if caught:
+        info["mesh_warnings"] = [str(w.message) for w in caught]
+    hand = Hand.from_arrays(nodes, tets, pins=pins, tendons={"_": pins[:2]}, fingertips=tips, metadata=info)
+    return hand.with_routing(routing)
+
+
 def four_finger() -> Hand:
     """The shipped four-finger validation hand (``data/four_finger.json``).
 
@@ -168,15 +224,63 @@ def four_finger() -> Hand:
     >>> hand.n_tendons, hand.fingertip_names
     (10, ['finger1', 'finger2', 'finger3', 'finger4'])
     """
-    path = DATA_DIR / "four_finger.json"
+    return _shipped("four_finger")
+
+
+def _shipped(name):
+    path = DATA_DIR / f"{name}.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; rebuild it with "
-                                f"`python -m foamlab.build_hands --out {path}`")
+                                f"`python -m foamlab.build_hands --hand {name}`")
     return Hand.load(path)
 
 
+def from_surface(surface, **options) -> Hand:
+    """Your own hand from a scanned or CAD surface: see :func:`foamlab.scans.from_surface`
+    (repair, scale and orient, mesh, pin, a starting routing)."""
+    from .scans import from_surface as build
+
+    return build(surface, **options)
+
+
+def anthropomorphic() -> Hand:
+    """The shipped anthropomorphic hand (``data/anthropomorphic.json``): five fingers
+    with an opposable thumb, 17 tendons (:mod:`foamlab.anthropomorphic`).
+
+    Example
+    -------
+    >>> hand = anthropomorphic()
+    >>> hand.n_tendons, hand.fingertip_names
+    (17, ['thumb', 'index', 'middle', 'ring', 'little'])
+    """
+    return _shipped("anthropomorphic")
+
+
+def gripper() -> Hand:
+    """The shipped two-finger gripper (``data/gripper.json``, :mod:`foamlab.gripper`).
+
+    Example
+    -------
+    >>> gripper().tendon_names
+    ['left_flexor', 'left_extensor', 'right_flexor', 'right_extensor']
+    """
+    return _shipped("gripper")
+
+
+def three_finger() -> Hand:
+    """The shipped three-finger hand (``data/three_finger.json``, :mod:`foamlab.three_finger`).
+
+    Example
+    -------
+    >>> three_finger().n_tendons, three_finger().fingertip_names
+    (7, ['finger1', 'finger2', 'finger3'])
+    """
+    return _shipped("three_finger")
+
+
 #: the hands shipped with foamlab, by name (see :func:`available`)
-BUILT_IN = {"four_finger": four_finger}
+BUILT_IN = {"four_finger": four_finger, "anthropomorphic": anthropomorphic, "gripper": gripper,
+            "three_finger": three_finger}
 
 
 def available() -> list[str]:
@@ -185,7 +289,7 @@ def available() -> list[str]:
     Example
     -------
     >>> available()
-    ['four_finger']
+    ['four_finger', 'anthropomorphic', 'gripper', 'three_finger']
     """
     return list(BUILT_IN)
 

@@ -279,9 +279,13 @@ def check_surface(surface, *, area_tol: float = 1e-14, scale: float = 1.0,
         raise ValueError(f"surface has {degenerate.size} degenerate (zero-area) triangle(s), "
                          f"e.g. face {degenerate[:5].tolist()}; repair the mesh first")
     if not mesh.is_watertight:
-        edges = trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1)
-        raise ValueError(f"surface is not watertight: {len(edges)} boundary edge(s) border holes; "
-                         f"close the holes (e.g. trimesh.repair.fill_holes) before meshing")
+        _, counts = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+        if np.any(counts == 1):
+            raise ValueError(f"surface is not watertight: {int(np.sum(counts == 1))} boundary edge(s) border "
+                             f"holes; close the holes (e.g. trimesh.repair.fill_holes) before meshing")
+        raise ValueError(f"surface is not a manifold: {int(np.sum(counts > 2))} edge(s) are shared by more "
+                         f"than two faces (two parts touch along an edge or at a point); move the parts "
+                         f"apart or union them (e.g. with manifold3d) before meshing")
     if not mesh.is_winding_consistent:
         raise ValueError("surface winding is inconsistent (some faces point inward); "
                          "fix normals (trimesh.repair.fix_normals) before meshing")

@@ -39,6 +39,20 @@ DEFAULT_SPACING = 1.0e-3
 DEFAULT_PATCH_RADIUS = 3.0e-3
 
 
+def _point(value, what) -> np.ndarray:
+    p = np.asarray(value, float)
+    if p.shape != (3,) or not np.all(np.isfinite(p)):
+        raise ValueError(f"{what} must be a point: three finite numbers (m), got {value!r}")
+    return p
+
+
+def _direction(value, what) -> np.ndarray:
+    d = np.asarray(value, float)
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not np.linalg.norm(d) > 0:
+        raise ValueError(f"{what} must be a non-zero direction (three numbers), got {value!r}")
+    return d / np.linalg.norm(d)
+
+
 @dataclass(frozen=True)
 class ViaPoint:
     """A point on the hand's surface: triangle ``face`` (a row of ``hand.faces``),
@@ -397,25 +411,71 @@ class Routing:
         >>> len(r.route("finger2_palm_side").via), r.route("finger2_palm_side").segments[0]
         (6, 'geodesic')
         """
-        start, end, side = (np.asarray(v, float) for v in (start, end, side))
-        if start.shape != (3,) or end.shape != (3,) or side.shape != (3,) or not np.linalg.norm(side) > 0:
-            raise ValueError("start, end (points, m) and side (a non-zero direction) need three numbers each")
+        start, end = _point(start, "start"), _point(end, "end")
         if int(n_via) < 2:
             raise ValueError(f"n_via must be at least 2, got {n_via}")
-        unit = side / np.linalg.norm(side)
-        reach = 0.05 * unit                                 # from far outside toward the line
         line = start + np.linspace(0.0, 1.0, int(n_via))[:, None] * (end - start)
+        self.add_tendon(name, self._skin_hits(line, [_direction(side, "side")] * len(line)), segments,
+                        **options)
+
+    def add_skin_tendon(self, name: str, waypoints, side, *, spacing: float = 0.008,
+                        segments: str = "geodesic", **options) -> None:
+        """A preset: a tendon along the polyline ``waypoints`` (anchor first, m), laid on
+        the skin on the side that ``side`` points to (one direction for all, or one per
+        waypoint, blended between them), a via point about every ``spacing`` m and at
+        each waypoint. Each point is pushed out along its side and projected onto the
+        nearest skin there (this finger's, not a neighbour's). ``options`` go to
+        :meth:`add_tendon`. How the shipped hands route tendons that bend round a palm.
+
+        Example
+        -------
+        >>> import foamlab
+        >>> hand = foamlab.hands.four_finger()
+        >>> r = Routing.from_hand(hand)
+        >>> tip = hand.rest_fingertips()[1]
+        >>> down_and_in = [tip - [0, 0, 0.004], tip - [0, 0, 0.075], (0.0, 0.005, 0.02)]
+        >>> r.add_skin_tendon("finger2_long_flexor", down_and_in, side=[(0, -1, 0), (0, -1, 0), (0, 0, 1)])
+        >>> len(r.route("finger2_long_flexor").via)
+        13
+        """
+        points = np.array([_point(p, "a waypoint") for p in waypoints])
+        if len(points) < 2:
+            raise ValueError(f"a tendon needs at least two waypoints, got {len(points)}")
+        sides = [side] * len(points) if np.ndim(side) == 1 else list(side)
+        if len(sides) != len(points):
+            raise ValueError(f"give one side for all waypoints or one per waypoint ({len(points)}), "
+                             f"got {len(sides)}")
+        sides = np.array([_direction(d, "side") for d in sides])
+        if not spacing > 0:
+            raise ValueError(f"spacing must be a positive length in m, got {spacing!r}")
+        line, dirs = [points[0]], [sides[0]]
+        for k in range(len(points) - 1):
+            n = max(1, int(np.ceil(np.linalg.norm(points[k + 1] - points[k]) / spacing)))
+            for t in np.linspace(0.0, 1.0, n + 1)[1:]:
+                line.append(points[k] + t * (points[k + 1] - points[k]))
+                dirs.append(_direction((1 - t) * sides[k] + t * sides[k + 1], "a blended side"))
+        self.add_tendon(name, self._skin_hits(np.array(line), dirs), segments, **options)
+
+    def _skin_hits(self, line, sides):
+        """Each point of ``line`` pushed out along its side and projected onto the
+        surface crossing nearest to it on that side."""
         surface = self._trimesh()
         hits = []
-        for p in line:
+        for p, unit in zip(line, sides):
+            reach = 0.05 * unit                             # from far outside toward the line
             locations, _, _ = surface.ray.intersects_location([p + reach], [-reach])
             ahead = (locations - p) @ unit if len(locations) else np.zeros(0)
-            if not np.any(ahead >= -1e-9):
-                raise ValueError(f"no surface on the {tuple(np.round(side, 2))} side of {tuple(np.round(p * 1e3, 1))} mm; "
-                                 f"check start, end and side")
-            # the crossing nearest the line on that side: this finger's skin, not a neighbour's
-            hits.append(locations[np.argmin(np.where(ahead >= -1e-9, ahead, np.inf))])
-        self.add_tendon(name, hits, segments, **options)
+            if np.any(ahead >= -1e-9):
+                # the crossing nearest the line on that side: this finger's skin, not a neighbour's
+                hit = locations[np.argmin(np.where(ahead >= -1e-9, ahead, np.inf))]
+            elif len(ahead) and np.abs(ahead).min() <= 0.005:
+                hit = locations[np.argmin(np.abs(ahead))]    # the point is just outside the skin
+            else:
+                raise ValueError(f"no surface on the {tuple(np.round(unit, 2).tolist())} side of "
+                                 f"{tuple(np.round(p * 1e3, 1).tolist())} mm; check the points and sides")
+            if not hits or np.linalg.norm(hit - hits[-1]) >= 2 * self.spacing:
+                hits.append(hit)      # (where the line turns a corner two can land together)
+        return hits
 
     def _copy(self, name, new_name, points):
         route = self.route(name)

@@ -519,7 +519,8 @@ class Simulator:
         converge fast, the factorisation is reused for quasi-Newton (L-BFGS) steps;
         a warm start begins with the previous solve's factorisation (for a small
         change this first step is the implicit-function predictor). If this fails,
-        load continuation sub-steps the activations from the start state.
+        load continuation steps the activations from the start state (adaptively: a
+        stage that fails is retried at half the step from the last one reached).
         Converged means max_i |dE/dx_i| <= force_tol (default 1e-5 N).
 
         Example
@@ -556,32 +557,8 @@ class Simulator:
         loads = self._loads(f)
         x, stats = self._newton(x_start, a, loads, max_iter, allow_reuse=x0 is not None)
         stages = 1
-        n_stages = 2
-        while continuation and not stats["converged"] and n_stages <= 64:
-            # Load continuation: walk from the start state's loads to the target.
-            start_loads = self._loads(start_f)
-            xs, total = x_start.copy(), dict(stats)
-            ok = True
-            for k in range(1, n_stages + 1):
-                t = k / n_stages
-                xs, st = self._newton(xs, start_a + t * (a - start_a),
-                                      start_loads + t * (loads - start_loads), max_iter, False)
-                total["iterations"] += st["iterations"]
-                total["factorizations"] += st["factorizations"]
-                if not st["converged"]:
-                    ok = False
-                    break
-            stages = n_stages
-            stats = {**st, "iterations": total["iterations"],
-                     "factorizations": total["factorizations"]}
-            if ok:
-                x = xs
-                stats["converged"] = True
-                stats["message"] = f"converged with load continuation in {n_stages} stages"
-                break
-            n_stages *= 4
-        if not stats["converged"] and stages > 1:
-            x = xs
+        if continuation and not stats["converged"]:
+            x, stats, stages = self._continue(x_start, start_a, self._loads(start_f), a, loads, max_iter, stats)
         res = self._result(x, a, f, stats, stages, time.perf_counter() - t0)
         self._factor_owner = res if res.converged and self._factor_valid else None
         if strict and not res.converged:
@@ -589,6 +566,39 @@ class Simulator:
                               f"(residual {res.residual:.3e} N > force_tol {self.force_tol:.1e} N "
                               f"after {res.iterations} iterations)")
         return res
+
+    def _continue(self, x_start, start_a, start_loads, a, loads, max_iter, stats):
+        """Load continuation from the start state: walk t from 0 to 1 through the
+        activations and loads start + t (target - start), each stage a warm-started
+        Newton solve from the last equilibrium reached. A stage that fails is retried
+        from there at half the step; one that converges doubles the next step. (Before,
+        a failure restarted from the start state with four times as many stages: on the
+        anthropomorphic hand one pose took 281 iterations that way.) Gives up below a
+        step of 1/MAX_STAGES. Returns (x, stats, stages)."""
+        total = dict(stats)
+        xs, t, dt, stages, tries = x_start.copy(), 0.0, 0.5, 0, 1
+        self._factor_valid = False
+        while t < 1.0 and dt >= 1.0 / MAX_STAGES:
+            tries += 1
+            t_next = min(1.0, t + dt)
+            x_try, st = self._newton(xs, start_a + t_next * (a - start_a),
+                                     start_loads + t_next * (loads - start_loads), max_iter, True)
+            total["iterations"] += st["iterations"]
+            total["factorizations"] += st["factorizations"]
+            if st["converged"]:
+                xs, t, stages, dt = x_try, t_next, stages + 1, 2.0 * dt
+            else:
+                dt *= 0.5
+        final = {**st, "iterations": total["iterations"], "factorizations": total["factorizations"]}
+        if t >= 1.0:
+            final["converged"] = True
+            final["message"] = f"converged with load continuation in {stages} stages"
+        else:
+            final["converged"] = False
+            final["message"] = (f"load continuation stalled at {t:.0%} of the way (a step of "
+                                f"{dt * 2:.3f} did not converge): {st['message']}")
+        # stages: those of the walk that converged, or (if it stalled) every one tried
+        return (xs, final, stages) if t >= 1.0 else (x_try, final, tries)
 
     def _factor_at(self, res: SolveResult) -> bool:
         """Factor the Hessian at an equilibrium (False if it is not positive
@@ -1019,6 +1029,10 @@ class _CurvaturePairs:
         r = solve(q)
         fem.lbfgs_second_loop(self.S, self.Y, self.rho, order, r, self.alphas)
         return r
+
+
+#: load continuation gives up when its step falls below 1 / MAX_STAGES of the way
+MAX_STAGES = 64
 
 
 def _max_nodal(g) -> float:

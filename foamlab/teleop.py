@@ -519,13 +519,30 @@ def evaluate_mapping(angles, activations, groups, n_splits=5, **params) -> dict:
 
 
 # ----------------------------------------------------------------------- operator
+#: robot finger names that a human finger of the glove imitates directly
+_HUMAN_NAMES = {"thumb": "thumb", "index": "index", "middle": "middle", "ring": "ring", "little": "pinkie",
+                "pinkie": "pinkie"}
+#: (human finger, tendon role): the glove sensors that role moves, with their weights
+_ROLE_SENSORS = {
+    ("thumb", "abductor"): (("thumb_index_abduction", 0.9),),
+    ("thumb", "adductor"): (("thumb_index_abduction", -0.6),),
+    ("thumb", "opponens"): (("thumb_rotation", 1.0), ("thumb_index_abduction", 0.3)),
+    ("index", "abductor"): (("middle_index_abduction", 0.8),),
+    ("pinkie", "abductor"): (("pinkie_ring_abduction", 0.8),),
+    ("pinkie", "opponens"): (("palm_arch", 0.9), ("pinkie_mcp", 0.3)),
+}
+
+
 class VirtualOperator:
     """A synthetic operator wearing a glove: shown robot activations, it forms a hand
     pose the way a person might, imperfectly.
 
     Model (documented so that nobody mistakes its output for measurements): each
-    robot finger k is imitated with one human finger (the first robot finger by the
-    thumb, the next by index, middle and ring; the pinkie follows the ring finger).
+    robot finger k is imitated with one human finger: by name where the robot's fingers
+    have human names (thumb, index, middle, ring, little), otherwise in order (the first
+    robot finger by the thumb, the next by index, middle and ring; the pinkie follows the
+    ring finger). Abductors, adductors and opponens tendons move the glove's abduction,
+    thumb-rotation and palm-arch sensors.
     A flexor activation a drives that finger's joints to ``theta_max tanh(g a)``, with
     a person-specific gain g; extensors straighten it; side tendons abduct the thumb.
     Flexing one finger drags its neighbours along (``coupling``, as human fingers are
@@ -544,12 +561,17 @@ class VirtualOperator:
         self.gain = self.rng.uniform(1.2, 1.8, len(self.tendon_names))
         fingers = PoseSet._fingers(self.tendon_names)
         human = ["thumb", "index", "middle", "ring"]
+        # a robot hand whose fingers have human names (the anthropomorphic hand) is
+        # imitated finger by finger; any other by order (the pinkie follows the ring)
+        named = set(fingers) <= set(_HUMAN_NAMES)
+        if named:
+            human = ["thumb", "index", "middle", "ring", "pinkie"]
         self._drive = []                     # (tendon index, joint index, weight)
         for k, (finger, tendons) in enumerate(fingers.items()):
-            h = human[min(k, 3)]
+            h = _HUMAN_NAMES[finger] if named else human[min(k, 3)]
             joints = [j for j, s in enumerate(self.sensors) if s.startswith(h + "_") and "abduction" not in s
                       and "rotation" not in s]
-            if h == "ring":
+            if h == "ring" and not named:
                 joints += [j for j, s in enumerate(self.sensors) if s.startswith("pinkie_") and "abduction" not in s]
             # a flexor curls the finger (distal joints most), an extensor opens its base
             # joint and a little of the rest: two different signatures in the joints
@@ -566,6 +588,10 @@ class VirtualOperator:
                 elif role in ("left", "right") and h == "thumb":
                     self._drive.append((t, self.sensors.index("thumb_index_abduction"),
                                         0.9 if role == "left" else -0.5))
+                else:
+                    self._drive += [(t, self.sensors.index(sensor), w)
+                                    for sensor, w in _ROLE_SENSORS.get((h, role), ())
+                                    if sensor in self.sensors]
         self._neighbours = {}
         for k, h in enumerate(human):
             self._neighbours[h] = [n for n in human[max(k - 1, 1):k + 2] if n != h and h != "thumb"]

@@ -37,7 +37,7 @@ import numpy as np
 from ._util import replacing
 from .simulator import Simulator
 
-__all__ = ["Workspace", "Approach", "sample", "compare", "draw_activations"]
+__all__ = ["Workspace", "Approach", "sample", "compare", "draw_activations", "opposition"]
 
 #: colours of the clouds drawn by :meth:`Workspace.show`, one per finger (cycled)
 CLOUD_COLORS = (0x1F77B4, 0x2CA02C, 0x9467BD, 0x17BECF, 0x8C564B, 0xE377C2)
@@ -355,6 +355,81 @@ def sample(sim, n: int = 200, seed=0, low=0.0, high=1.0, *, progress: bool = Fal
     return Workspace(A, tips, ok, list(hand.tendon_names), list(hand.fingertip_names),
                      str(hand.metadata.get("name", "hand")), int(seed), time.perf_counter() - t0,
                      _contact_radii(hand), sim)
+
+
+def _finger_tendons(hand, finger) -> np.ndarray:
+    """Mask of the tendons named for a finger (name starts with it: "index_flexor")."""
+    return np.array([n == finger or n.startswith(f"{finger}_") for n in hand.tendon_names])
+
+
+def opposition(sim, fingers=None, thumb: str = "thumb", tol: float = 5e-3, starts: int = 6, seed=0,
+               max_iter: int = 30) -> dict:
+    """The Kapandji-style opposition test: for each finger, activations that bring the
+    thumb's tip within ``tol`` m of that fingertip, found by bounded Gauss-Newton on the
+    distance between the two fingertip points over the thumb's and that finger's tendons
+    (those whose names start with the two names; the rest stay slack), from ``starts``
+    seeded random starts (the first: every one of those tendons at 0.5), stopping at the
+    first start that gets within 0.8 ``tol``. The best activations are then re-simulated from
+    rest, and that distance is the one reported.
+
+    Returns {finger: :class:`Approach`} (``refined`` True; ``touch`` says whether the
+    foam of the two tips overlaps, the simulator having no contact).
+
+    Example
+    -------
+    >>> import foamlab
+    >>> sim = foamlab.Simulator(foamlab.hands.anthropomorphic())
+    >>> index = opposition(sim, ["index"])["index"]
+    >>> bool(index.distance <= 5e-3)
+    True
+    """
+    from .posing import _selector, gauss_newton
+
+    if not isinstance(sim, Simulator):
+        raise ValueError(f"opposition needs a foamlab.Simulator, got {type(sim).__name__}")
+    hand = sim.hand
+    names = hand.fingertip_names
+    if thumb not in names:
+        raise ValueError(f"no fingertip {thumb!r} on this hand (it has {', '.join(names)}); name the thumb")
+    fingers = [n for n in names if n != thumb] if fingers is None else list(fingers)
+    unknown = [f for f in fingers if f not in names or f == thumb]
+    if unknown:
+        raise ValueError(f"{unknown} are not fingertips other than the thumb ({', '.join(names)})")
+    tol = float(tol)
+    if not tol > 0:
+        raise ValueError(f"tol must be a positive distance in m, got {tol!r}")
+    radii = _contact_radii(hand)
+    rng = np.random.default_rng(seed)
+    out = {}
+    for finger in fingers:
+        free = _finger_tendons(hand, thumb) | _finger_tendons(hand, finger)
+        if not free.any():
+            raise ValueError(f"no tendon is named for {thumb!r} or {finger!r} (names like "
+                             f"'{finger}_flexor'), so opposition cannot tell which tendons to use")
+        P = _selector(sim.n_nodes, [np.asarray(hand.fingertips[n], np.int64) for n in (thumb, finger)])
+        S = P[:3] - P[3:]
+        best = None
+        for k in range(int(starts)):
+            a0 = np.zeros(hand.n_tendons)
+            a0[free] = 0.5 if k == 0 else rng.uniform(0.0, 1.0, int(free.sum()))
+            start = sim.solve(a0)
+            if not start.converged:
+                continue
+            a, res, r, *_ = gauss_newton(sim, S, np.zeros(3), a0, start, free=free, max_iter=max_iter,
+                                         done=lambda r: float(np.linalg.norm(r)) <= 0.8 * tol)
+            d = float(np.linalg.norm(r))
+            if best is None or d < best[0]:
+                best = (d, a.copy())
+            if d <= 0.8 * tol:          # a margin for the re-simulation from rest
+                break
+        if best is None:
+            raise ValueError(f"no start of the {thumb}-{finger} search converged")
+        check = sim.solve(best[1])                         # re-simulated from rest
+        tips = (P @ check.x.ravel()).reshape(2, 3)
+        i, j = names.index(thumb), names.index(finger)
+        out[finger] = Approach((thumb, finger), float(np.linalg.norm(tips[0] - tips[1])), best[1], tips,
+                               None, True, float(radii[i] + radii[j]))
+    return out
 
 
 def compare(ws_a: Workspace, ws_b: Workspace, labels=("A", "B"), alpha: float | None = None):

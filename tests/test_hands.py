@@ -1,0 +1,182 @@
+"""More hands (issue 13): smooth SDF surfaces, the anthropomorphic hand, skin routing,
+opposition, and the adaptive load continuation that the hand's large poses need."""
+import numpy as np
+import pytest
+import trimesh
+
+import foamlab
+from foamlab import anthropomorphic, hands, surfaces
+from foamlab.routing import Routing
+from foamlab.workspace import opposition
+
+
+# ------------------------------------------------------------------ SDF surfaces
+def test_relaxed_surface_has_good_triangles_and_keeps_its_flat_face():
+    rod = surfaces.finger((0.0, 0.0, -0.01), (0, 0, 1), (0.03, 0.02, 0.015), (0.008, 0.006))
+    shape = surfaces.cut_below(surfaces.smooth_union([rod, surfaces.sphere((0, 0, 0), 0.012)], 0.004), 0.0)
+    bounds = [(-0.02, -0.02, -0.001), (0.02, 0.02, 0.06)]
+    relaxed = surfaces.surface_from_sdf(shape, bounds, 0.004)
+    raw = surfaces.surface_from_sdf(shape, bounds, 0.004, iterations=0)
+    assert relaxed.is_watertight and relaxed.is_winding_consistent
+    worst = lambda m: np.degrees(np.percentile(m.face_angles.min(axis=1), 1))
+    assert worst(relaxed) > 22 and worst(relaxed) > worst(raw) + 2
+    shipped = trimesh.load(hands.DATA_DIR / "anthropomorphic.stl")    # marching tets alone: 17.6, 0.2 deg
+    assert worst(shipped) > 25 and np.degrees(shipped.face_angles.min()) > 5
+    flat = np.abs(relaxed.vertices[:, 2]) < 1e-9
+    assert flat.sum() >= 6 and relaxed.bounds[0, 2] > -1e-9      # the cut stays a flat face
+    # the relaxed vertices lie on the shape (projected: the SDF is ~0 there; those kept by
+    # the crease sit where marching tetrahedra put them, within a fraction of an edge)
+    d = np.abs([shape(*p) for p in relaxed.vertices])
+    assert np.median(d) < 2e-5 and d.max() < 0.2 * 0.004
+
+
+def test_surface_from_sdf_refuses_bad_input():
+    ball = surfaces.sphere((0, 0, 0), 0.01)
+    with pytest.raises(ValueError, match="bounds must be two corners"):
+        surfaces.surface_from_sdf(ball, [(0, 0, 0), (-1, 1, 1)], 0.004)
+    with pytest.raises(ValueError, match="edge_length must be a positive"):
+        surfaces.surface_from_sdf(ball, [(-0.02,) * 3, (0.02,) * 3], 0.0)
+    with pytest.raises(ValueError, match="no inside"):
+        surfaces.surface_from_sdf(ball, [(0.05,) * 3, (0.08,) * 3], 0.004)
+
+
+# ------------------------------------------------------------------ the anthropomorphic hand
+@pytest.fixture(scope="module")
+def anthro():
+    return hands.anthropomorphic()
+
+
+@pytest.fixture(scope="module")
+def anthro_sim(anthro):
+    return foamlab.Simulator(anthro)
+
+
+def test_anthropomorphic_hand_is_shipped_as_the_issue_asks(anthro):
+    assert "anthropomorphic" in hands.available() and hands.get("anthropomorphic").digest() == anthro.digest()
+    assert anthro.fingertip_names == ["thumb", "index", "middle", "ring", "little"]
+    assert 1500 <= anthro.n_nodes <= 3000 and 14 <= anthro.n_tendons <= 18
+    assert np.all(anthro.nodes[anthro.pins, 2] < 1e-6) and len(anthro.pins) > 20     # the wrist
+    for name in ("index", "middle", "ring", "little"):
+        assert f"{name}_flexor" in anthro.tendon_names and f"{name}_extensor" in anthro.tendon_names
+    assert {"thumb_flexor", "thumb_opponens", "thumb_adductor"} <= set(anthro.tendon_names)
+    assert anthro.routing is not None                   # tendons are a routing design, not node lists
+    from foamlab import anatomy
+    frames = anatomy.finger_frames(anthro)
+    assert set(frames) == set(anthro.fingertip_names) and frames["index"].source == "hand file"
+    surface = trimesh.load(hands.DATA_DIR / "anthropomorphic.stl")
+    assert surface.is_watertight and abs(surface.volume - anthro.volume) < 0.03 * anthro.volume
+
+
+def test_the_shipped_anthropomorphic_hand_rebuilds_exactly(anthro):
+    assert anthropomorphic.build().digest() == anthro.digest()
+
+
+def test_each_finger_tendon_moves_its_own_finger(anthro, anthro_sim):
+    rest = anthro_sim.solve(np.zeros(anthro.n_tendons)).fingertips
+    for finger in ("index", "little", "thumb"):
+        a = np.zeros(anthro.n_tendons)
+        a[anthro.tendon_names.index(f"{finger}_flexor")] = 0.6
+        res = anthro_sim.solve(a)
+        moved = np.linalg.norm(res.fingertips - rest, axis=1)
+        own = anthro.fingertip_names.index(finger)
+        assert res.converged and moved[own] > 0.02 and moved[own] > 4 * np.delete(moved, own).max()
+
+
+def test_thumb_opposes_every_finger(anthro_sim):
+    """The Kapandji-style check of the issue: for each finger, activations of the thumb's
+    and that finger's tendons bring the two tips within 5 mm, re-simulated from rest."""
+    names = anthro_sim.hand.tendon_names
+    found = opposition(anthro_sim)
+    assert set(found) == {"index", "middle", "ring", "little"}
+    for finger, approach in found.items():
+        assert approach.refined and approach.distance <= 5e-3, approach.message
+        assert approach.touch                      # the foam of the two tips overlaps
+        used = {names[i] for i in np.nonzero(approach.activations)[0]}
+        assert all(n.startswith(("thumb_", f"{finger}_")) for n in used)
+        tips = anthro_sim.solve(approach.activations).fingertips
+        thumb, other = tips[0], tips[anthro_sim.hand.fingertip_names.index(finger)]
+        assert abs(np.linalg.norm(thumb - other) - approach.distance) < 1e-6
+
+
+def test_opposition_refuses_what_it_cannot_do(anthro_sim):
+    with pytest.raises(ValueError, match="no fingertip 'pollex'"):
+        opposition(anthro_sim, thumb="pollex")
+    with pytest.raises(ValueError, match="not fingertips other than the thumb"):
+        opposition(anthro_sim, ["thumb"])
+
+
+# ------------------------------------------------------------------ skin routing
+def test_skin_tendon_follows_a_polyline_and_checks_its_sides(four_finger):
+    r = Routing.from_hand(four_finger)
+    tip = four_finger.rest_fingertips()[1]
+    path = [tip - [0, 0, 0.004], tip - [0, 0, 0.075], (0.0, 0.005, 0.02)]
+    r.add_skin_tendon("long", path, side=[(0, -1, 0), (0, -1, 0), (0, 0, 1)], spacing=0.01)
+    points = r.positions("long")
+    assert np.linalg.norm(points[0] - path[0]) < 0.01 and abs(points[-1][2] - 0.02) < 1e-3
+    assert np.all(np.linalg.norm(np.diff(points, axis=0), axis=1) >= 2e-3)
+    with pytest.raises(ValueError, match="one side for all waypoints or one per waypoint"):
+        r.add_skin_tendon("bad", path, side=[(0, 1, 0)] * 2)
+    with pytest.raises(ValueError, match="no surface on the"):
+        r.add_skin_tendon("air", [(0.0, 0.0, 0.3), (0.0, 0.0, 0.4)], side=(0, 0, 1))
+    with pytest.raises(ValueError, match="non-zero direction"):
+        r.add_skin_tendon("bad", path, side=(0, 0, 0))
+
+
+# ------------------------------------------------------------------ solver
+def test_adaptive_continuation_keeps_its_progress(anthro, anthro_sim):
+    """A pose that Newton from rest cannot reach within max_iter converges by load
+    continuation, and a stage that fails is retried at half the step from where the
+    walk got to rather than from the start."""
+    a = np.random.default_rng(0).uniform(0, 1, (10, anthro.n_tendons))[9]   # the hardest of ten
+    res = anthro_sim.solve(a)
+    assert res.converged and res.continuation_stages >= 2
+    assert "load continuation" in res.message
+    np.testing.assert_allclose(res.fingertips, anthro_sim.solve(a).fingertips, atol=1e-5)
+
+
+def test_non_manifold_surface_gets_its_own_message():
+    a = trimesh.creation.box((0.01, 0.01, 0.01))
+    b = trimesh.creation.box((0.01, 0.01, 0.01))
+    b.apply_translation((0.01, 0.01, 0.0))                  # the two boxes share one edge
+    both = trimesh.util.concatenate([a, b])
+    with pytest.raises(ValueError, match="not a manifold: .* shared by more than two faces"):
+        foamlab.meshing.check_surface(both)
+
+
+# ------------------------------------------------------------------ every hand works everywhere
+@pytest.mark.parametrize("name", ["anthropomorphic", "gripper", "three_finger"])
+def test_every_hand_works_everywhere(name, tmp_path):
+    """Sliders and view (03), datasets and learners (05), a glove mapping (06) and the
+    studio (07) for each shipped hand: its tendon count drives every widget."""
+    from foamlab import datasets, learners, live, teleop, viz
+    from foamlab.studio import RoutingStudio
+
+    hand = hands.get(name)
+    n = hand.n_tendons
+    sim = foamlab.Simulator(hand)
+    scene = viz.HandScene(hand)
+    panel = live.TendonPanel(sim, scene)
+    assert len(panel.sliders) == n
+    panel.sliders[0].value = 0.3
+    res = panel.live.wait()
+    assert res.converged and res.activations[0] == 0.3
+    ds = datasets.generate(hand, 12, seed=0, high=0.5, progress=False)
+    assert ds.n_unconverged == 0 and ds.activations.shape == (12, n)
+    for learner in (learners.NearestNeighbor(), learners.Ridge()):
+        assert learner.fit(ds.fingertips, ds.activations).predict(ds.fingertips[:3]).shape == (3, n)
+    session = teleop.synthetic_session(tmp_path / "glove.sqlite", hand.tendon_names, repetitions=2)
+    d = session.arrays()
+    mapping = teleop.GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
+    assert mapping.predict(d["angles"][:2]).shape == (2, n)
+    assert "SYNTHETIC" in session.metadata["source"]
+    studio = RoutingStudio(hand)
+    assert len(studio.sliders) == n and set(studio.frames) == set(hand.fingertip_names)
+
+
+def test_gripper_closes_on_a_grasp():
+    sim = foamlab.Simulator(hands.gripper())
+    names = sim.hand.tendon_names
+    rest = sim.solve(np.zeros(4)).fingertips
+    grasp = sim.solve({"left_flexor": 0.6, "right_flexor": 0.6}).fingertips
+    assert np.linalg.norm(rest[0] - rest[1]) > 0.03 and np.linalg.norm(grasp[0] - grasp[1]) < 0.005
+    assert names == ["left_flexor", "left_extensor", "right_flexor", "right_extensor"]
