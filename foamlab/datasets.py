@@ -269,16 +269,20 @@ def locality_chunks(activations, chunk_size):
     return chunks
 
 
-def tendon_groups(sim, level=0.5, overlap=0.25):
+def tendon_groups(sim, level=0.5, coupled=0.6):
     """Which tendons move the same part of the hand, and how much each node belongs
     to each group.
 
-    From the node Jacobian at the pose with every activation at ``level``:
-    r[node, t] = |dx_node / da_t|. Tendons t and u share a group when their motion
-    fields overlap, sum_n min(r_nt, r_nu) > ``overlap`` min(sum_n r_nt, sum_n r_nu);
-    groups are the connected components. weights[node, G] = |r[node, G]|^2 over the
-    sum for all groups (rows sum to 1). If a tendon is slack at that pose, or the
-    solve fails, all tendons form one group.
+    From the Jacobians at the pose with every activation at ``level``: each tendon
+    belongs to the fingertip it moves most (|d tip / d a_t|); a tendon that moves a
+    second fingertip by more than ``coupled`` times as much joins the two fingertips'
+    groups into one. A tendon slack at that pose (its Jacobian is zero) goes to the
+    fingertip its name starts with, else into a group of its own. (Before, tendons were
+    grouped by the overlap of their whole motion fields; on the anthropomorphic hand
+    the palm's shared motion, and one slack tendon, put all 17 into one group, so that
+    no warm start was near enough and 66 of 80 poses were solved from rest.)
+    weights[node, G] = |dx_node / da_G|^2 over the sum for all groups (rows sum to 1).
+    If the solve fails, or every tendon is slack there, all tendons form one group.
 
     Returns (groups, weights): a list of tendon index arrays and (n_nodes, n_groups).
 
@@ -289,22 +293,41 @@ def tendon_groups(sim, level=0.5, overlap=0.25):
     >>> [g.tolist() for g in groups]
     [[0, 1, 8, 9], [2, 3], [4, 5], [6, 7]]
     """
-    n_t = sim.hand.n_tendons
+    hand = sim.hand
+    n_t, n_f = hand.n_tendons, hand.n_fingers
     one = [np.arange(n_t)], np.ones((sim.n_nodes, 1))
-    if n_t == 0:
+    if n_t == 0 or n_f == 0:
         return one
     res = sim.solve(np.full(n_t, float(level)))
-    if not res.converged or np.any(res.tendon_tensions <= 0):
+    if not res.converged:
         return one
     r = np.linalg.norm(sim.node_jacobian(res).reshape(sim.n_nodes, 3, n_t), axis=1)
-    total = r.sum(axis=0)
-    label = np.arange(n_t)
+    tip = np.linalg.norm(sim.fingertip_jacobian(res).reshape(n_f, 3, n_t), axis=1)     # (fingers, tendons)
+    if not tip.any():
+        return one                             # every tendon slack: nothing to tell them apart
+    parent = list(range(n_f + n_t))            # union-find over fingertips, then lone tendons
+
+    def find(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    owner = np.empty(n_t, int)
     for t in range(n_t):
-        for u in range(t + 1, n_t):
-            if np.minimum(r[:, t], r[:, u]).sum() > overlap * min(total[t], total[u]):
-                label[label == label[u]] = label[t]
-    groups = [np.nonzero(label == g)[0] for g in np.unique(label)]
+        if tip[:, t].max() <= 0:
+            named = [f for f, name in enumerate(hand.fingertip_names) if hand.tendon_names[t].startswith(name)]
+            owner[t] = named[0] if named else n_f + t
+            continue
+        order = np.argsort(-tip[:, t])
+        owner[t] = order[0]
+        for f in order[1:]:
+            if tip[f, t] > coupled * tip[order[0], t]:
+                parent[find(f)] = find(order[0])
+    label = np.array([find(o) for o in owner])
+    groups = [np.nonzero(label == g)[0] for g in dict.fromkeys(label)]
     weights = np.stack([(r[:, g] ** 2).sum(axis=1) for g in groups], axis=1)
+    weights[:, [k for k, g in enumerate(groups) if not r[:, g].any()]] = 1e-30
     weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
     return groups, weights
 

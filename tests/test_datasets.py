@@ -151,7 +151,7 @@ def test_tendon_groups_find_the_fingers(four_finger_sim):
         assert weights[idx].argmax(axis=1).tolist() == [f] * len(idx)
 
 
-def test_tendon_groups_fall_back_to_one_group_when_a_tendon_is_slack(four_finger_sim):
+def test_tendon_groups_fall_back_to_one_group_when_every_tendon_is_slack(four_finger_sim):
     groups, weights = datasets.tendon_groups(four_finger_sim, level=0.0)   # every tendon slack
     assert len(groups) == 1 and groups[0].tolist() == list(range(10)) and weights.shape == (1001, 1)
 

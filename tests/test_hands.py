@@ -180,3 +180,16 @@ def test_gripper_closes_on_a_grasp():
     grasp = sim.solve({"left_flexor": 0.6, "right_flexor": 0.6}).fingertips
     assert np.linalg.norm(rest[0] - rest[1]) > 0.03 and np.linalg.norm(grasp[0] - grasp[1]) < 0.005
     assert names == ["left_flexor", "left_extensor", "right_flexor", "right_extensor"]
+
+
+def test_tendon_groups_follow_the_fingers(anthro_sim):
+    """Warm starts of a dataset patch each finger from its own nearest poses: the groups
+    must be the fingers (one slack tendon or the palm's shared motion merged all 17
+    tendons into one group before, and 66 of 80 poses were then solved from rest)."""
+    from foamlab.datasets import tendon_groups
+
+    groups, weights = tendon_groups(anthro_sim)
+    names = anthro_sim.hand.tendon_names
+    by_finger = sorted(sorted({names[t].split("_")[0] for t in g}) for g in groups)
+    assert by_finger == [["index"], ["little"], ["middle"], ["ring"], ["thumb"]]
+    assert weights.shape == (anthro_sim.n_nodes, 5) and np.allclose(weights.sum(axis=1), 1)
