@@ -171,6 +171,36 @@ def orient(wrist_point, wrist_normal, palm_normal, scale=1.0) -> np.ndarray:
     return T
 
 
+def _cut_below_wrist(mesh):
+    """(the part of a closed surface above z = 0, closed by a flat cap; how far the cut
+    plane was moved, m). A cut can leave faces that touch (slivers where the plane grazes
+    a vertex, or a flat face retriangulated into overlapping triangles); each try is
+    checked, with manifold3d's trim and then trimesh's slice capped by earcut, and the
+    plane is moved by up to 0.5 mm until one is clean."""
+    import manifold3d as mf
+
+    from .meshing import _crossing_faces
+
+    for shift in (0.0, 2e-4, -2e-4, 5e-4, -5e-4):
+        moved = mesh.copy()
+        moved.vertices[:, 2] -= shift
+        solid = mf.Manifold(mf.Mesh64(vert_properties=np.asarray(moved.vertices, np.float64),
+                                      tri_verts=np.asarray(moved.faces, np.uint64)))
+        trimmed = solid.trim_by_plane((0.0, 0.0, 1.0), 0.0).to_mesh64()
+        tries = [lambda: trimesh.Trimesh(np.asarray(trimmed.vert_properties)[:, :3], np.asarray(trimmed.tri_verts),
+                                         process=True),
+                 lambda: trimesh.intersections.slice_mesh_plane(moved, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0), cap=True,
+                                                                engine="earcut")]
+        for make in tries:
+            cut = make()
+            cut.merge_vertices()
+            if cut.is_watertight and len(_crossing_faces(cut.vertices, cut.faces)[0]) == 0:
+                cut.vertices[:, 2] = np.maximum(cut.vertices[:, 2], 0.0)
+                return cut, shift
+    raise ValueError("cutting the surface at the wrist plane leaves faces that touch, even with the plane moved "
+                     "by up to 0.5 mm; cut it in the scanning or CAD software and give the wrist plane on the cut")
+
+
 def from_surface(surface, *, wrist, fingertips, palm_normal, scale: float = 1.0, name: str = "my_hand",
                  max_volume: float | None = None, tip_radius: float = 0.005, max_hole_edges: int = 12,
                  max_contraction: float = 0.3):
@@ -214,11 +244,13 @@ def from_surface(surface, *, wrist, fingertips, palm_normal, scale: float = 1.0,
         raise ValueError(f"scale must be a positive factor to metres (1e-3 for mm), got {scale!r}")
     T = orient(wrist[0], wrist[1], palm_normal, scale)
     mesh.apply_transform(T)
-    if mesh.vertices[:, 2].min() < -1e-9:
-        mesh = trimesh.intersections.slice_mesh_plane(mesh, (0, 0, 1), (0, 0, 0), cap=True)
-        done.append("cut off everything below the wrist plane and capped the cut")
-    if mesh.vertices[:, 2].max() <= 0:
+    z = mesh.vertices[:, 2]
+    if z.max() <= 0.05 * np.ptp(z):
         raise ValueError("nothing of the surface lies above the wrist plane: does its normal point into the hand?")
+    if z.min() < -1e-9:
+        mesh, shift = _cut_below_wrist(mesh)
+        done.append("cut off everything below the wrist plane and capped the cut"
+                    + (f" (the plane moved by {shift * 1e3:+.1f} mm to cut cleanly)" if shift else ""))
     tips = {n: trimesh.transform_points([_point(p, f"fingertip {n!r}")], T)[0] for n, p in fingertips.items()}
     reach = {n: float(mesh.nearest.on_surface([p])[1][0]) for n, p in tips.items()}
     off = {n: round(d * 1e3, 1) for n, d in reach.items() if d > 2 * tip_radius}

@@ -193,3 +193,74 @@ def test_tendon_groups_follow_the_fingers(anthro_sim):
     by_finger = sorted(sorted({names[t].split("_")[0] for t in g}) for g in groups)
     assert by_finger == [["index"], ["little"], ["middle"], ["ring"], ["thumb"]]
     assert weights.shape == (anthro_sim.n_nodes, 5) and np.allclose(weights.sum(axis=1), 1)
+
+
+# ------------------------------------------------------------------ your own surface
+def _scan_mm():
+    scan = trimesh.load(hands.DATA_DIR / "anthropomorphic.stl")
+    scan.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    scan.apply_scale(1000.0)
+    return scan
+
+
+def test_from_surface_repairs_orients_and_routes(tmp_path):
+    scan = _scan_mm()
+    holed = trimesh.Trimesh(scan.vertices, scan.faces[1:])
+    path = tmp_path / "scan.stl"
+    holed.export(path)
+    hand = hands.from_surface(path, wrist=((0, 0, 0), (0, -1, 0)), palm_normal=(0, 0, 1), scale=1e-3,
+                              fingertips={"index": (34, -156, -1), "little": (-40, -139, -2)})
+    assert "filled 1 hole(s) (3 boundary edges)" in hand.metadata["repairs"]     # (and the STL's
+    assert hand.metadata["repairs"][0].startswith("merged")                      # per-face vertices)
+    assert hand.nodes[:, 2].min() > -1e-9 and np.all(hand.nodes[hand.pins, 2] < 1e-6)
+    assert hand.tendon_names == ["index_flexor", "index_extensor", "little_flexor", "little_extensor"]
+    # oriented: the index tip is where the anthropomorphic hand has it, in metres
+    np.testing.assert_allclose(hand.rest_fingertips()[0], hands.anthropomorphic().rest_fingertips()[1], atol=4e-3)
+    flexed = foamlab.Simulator(hand).solve({"index_flexor": 0.5})
+    assert flexed.converged and np.linalg.norm(flexed.fingertip("index") - hand.rest_fingertips()[0]) > 0.008
+    # a forearm below the wrist plane is cut off and capped
+    low = hands.from_surface(scan, wrist=((0, -40, 0), (0, -1, 0)), palm_normal=(0, 0, 1), scale=1e-3,
+                             fingertips={"middle": (12, -168, 0)})
+    assert any(r.startswith("cut off everything below the wrist plane") for r in low.metadata["repairs"])
+    assert low.nodes[:, 2].max() < 0.135
+
+
+def test_from_surface_refuses_what_it_cannot_repair(tmp_path):
+    scan = _scan_mm()
+    ok = dict(wrist=((0, 0, 0), (0, -1, 0)), palm_normal=(0, 0, 1), scale=1e-3, fingertips={"index": (34, -156, -1)})
+    with pytest.raises(ValueError, match="larger than max_hole_edges"):
+        hands.from_surface(trimesh.Trimesh(scan.vertices, scan.faces[200:]), **ok)
+    two = trimesh.util.concatenate([scan, trimesh.creation.icosphere(radius=5.0).apply_translation((200, 0, 0))])
+    with pytest.raises(ValueError, match="2 separate pieces"):
+        hands.from_surface(two, **ok)
+    (tmp_path / "hand.step").write_text("not a mesh")
+    with pytest.raises(ValueError, match="STL, OBJ, PLY or OFF"):
+        hands.from_surface(tmp_path / "hand.step", **ok)
+    with pytest.raises(ValueError, match="not on the surface"):
+        hands.from_surface(scan, **{**ok, "fingertips": {"index": (34, -156, 60)}})
+    with pytest.raises(ValueError, match="parallel to the wrist normal"):
+        hands.from_surface(scan, **{**ok, "palm_normal": (0, 1, 0)})
+    with pytest.raises(ValueError, match="nothing of the surface lies above the wrist plane"):
+        hands.from_surface(scan, **{**ok, "wrist": ((0, 0, 0), (0, 1, 0))})
+
+
+@pytest.mark.parametrize("name", ["gripper", "three_finger"])
+def test_shipped_procedural_hands_rebuild_exactly(name):
+    import importlib
+
+    module = importlib.import_module(f"foamlab.{name}")
+    assert module.build().digest() == hands.get(name).digest()
+
+
+def test_build_hands_cli_writes_hand_and_surface(tmp_path):
+    from foamlab import build_hands
+
+    build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
+    assert Hand_load(tmp_path / "g.json").digest() == hands.gripper().digest()
+    assert trimesh.load(tmp_path / "g.stl").is_watertight
+    with pytest.raises(SystemExit):
+        build_hands.main(["--hand", "all", "--out", str(tmp_path / "x.json")])
+
+
+def Hand_load(path):
+    return foamlab.Hand.load(path)
