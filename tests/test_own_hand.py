@@ -97,7 +97,7 @@ def test_command_lines_take_a_hand_file(tmp_path, finger):
 
 
 def test_hands_by_name_file_or_object(tmp_path, finger):
-    assert foamlab.hands.available() == ["four_finger"]
+    assert foamlab.hands.available() == ["four_finger", "anthropomorphic", "gripper", "three_finger"]
     path = finger.save(tmp_path / "f.json")
     for spec in ("four_finger", path, str(path), path.with_suffix(".npz"), finger):
         assert isinstance(foamlab.hands.get(spec), Hand)
@@ -269,8 +269,12 @@ def test_tab_completion_finds_the_lazy_chapters():
 def test_the_readme_own_hand_example_runs(tmp_path, monkeypatch):
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     section = readme.split("### Your own hand", 1)[1]
-    code = section.split("```python\n", 1)[1].split("```", 1)[0]
+    scan_code, code = [block.split("```", 1)[0] for block in section.split("```python\n")[1:3]]
     monkeypatch.chdir(tmp_path)
+    scan = {}
+    exec(compile(scan_code, "README.md", "exec"), scan)           # from_surface's worked example
+    assert scan["hand"].tendon_names == ["index_flexor", "index_extensor", "middle_flexor", "middle_extensor"]
+    assert Hand.load(tmp_path / "my_scan.json").digest() == scan["hand"].digest()
     scope = {}
     exec(compile(code, "README.md", "exec"), scope)
     assert scope["res"].converged and scope["hand"].n_tendons == 1
