@@ -196,6 +196,13 @@ class Routing:
             self._check_route(name, route)
             self._tendons[name] = route
 
+    def __getstate__(self):
+        # the geodesic solver (potpourri3d) cannot be pickled: a dataset's Dask workers
+        # receive the hand, and with it its routing; they rebuild the solver if they need it
+        state = dict(self.__dict__)
+        state["_geodesic"] = None
+        return state
+
     # ------------------------------------------------------------ building
     @classmethod
     def from_hand(cls, hand) -> "Routing":

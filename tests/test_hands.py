@@ -264,3 +264,21 @@ def test_build_hands_cli_writes_hand_and_surface(tmp_path):
 
 def Hand_load(path):
     return foamlab.Hand.load(path)
+
+
+def test_a_routed_hand_goes_to_dask_workers(monkeypatch):
+    """Datasets of a hand with a routing run on several workers: the hand (and its
+    routing, whose geodesic solver cannot be pickled) travels to them."""
+    import pickle
+
+    from foamlab import datasets
+
+    hand = hands.gripper()
+    foamlab.Simulator(hand)                                  # builds the geodesic embedding
+    again = pickle.loads(pickle.dumps(hand))
+    assert again.digest() == hand.digest()
+    monkeypatch.setattr(datasets, "SMALL_JOB", 0)            # a cluster even for 4 poses
+    serial = datasets.generate(hand, 4, seed=5, high=0.3, chunk_size=2, progress=False)
+    parallel = datasets.generate(hand, 4, seed=5, high=0.3, chunk_size=2, n_workers=2, progress=False)
+    np.testing.assert_allclose(parallel.fingertips, serial.fingertips, atol=1e-7)
+    assert parallel.metadata["workers"] == 2 and parallel.n_unconverged == 0
