@@ -47,8 +47,6 @@ from __future__ import annotations
 import numpy as np
 
 from . import surfaces
-from .meshing import tetrahedralize
-from .routing import Routing
 
 __all__ = ["FINGERS", "surface", "sdf", "build", "TENDON_CONTRACTIONS"]
 

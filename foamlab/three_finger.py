@@ -17,7 +17,7 @@ import numpy as np
 
 from . import surfaces
 
-__all__ = ["FINGERS", "surface", "sdf", "build"]
+__all__ = ["ANGLES", "surface", "sdf", "build"]
 
 PALM_RADIUS, PALM_HEIGHT, PALM_ROUNDING = 0.034, 0.020, 0.007
 ANGLES = {"finger1": 0.0, "finger2": 120.0, "finger3": 240.0}

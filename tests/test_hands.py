@@ -256,14 +256,10 @@ def test_build_hands_cli_writes_hand_and_surface(tmp_path):
     from foamlab import build_hands
 
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
-    assert Hand_load(tmp_path / "g.json").digest() == hands.gripper().digest()
+    assert foamlab.Hand.load(tmp_path / "g.json").digest() == hands.gripper().digest()
     assert trimesh.load(tmp_path / "g.stl").is_watertight
     with pytest.raises(SystemExit):
         build_hands.main(["--hand", "all", "--out", str(tmp_path / "x.json")])
-
-
-def Hand_load(path):
-    return foamlab.Hand.load(path)
 
 
 def test_a_routed_hand_goes_to_dask_workers(monkeypatch):
