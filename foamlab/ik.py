@@ -26,7 +26,7 @@ from . import learners as L
 from .datasets import Dataset, _chain_order
 
 __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand",
-           "merge", "summary_table", "plot_learning_curves", "METHODS", "PAPER_METHODS", "main"]
+           "merge", "summary_table", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
 #: is its budget of environment steps; its rows also record the simulator calls it
@@ -374,44 +374,75 @@ def _fit_stored(train, task, seeds, models):
     return task, seeds
 
 
+def _draw_curves(ax, rows, names, colors, title):
+    """Mean error per size of each named method (band: min to max over seeds), log-log."""
+    for name in names:
+        sizes = sorted({r["size"] for r in rows if r["method"] == name})
+        if not sizes:
+            continue
+        at = [[r for r in rows if r["method"] == name and r["size"] == s] for s in sizes]
+        vals = [[r["mean_cm"] for r in rs] for rs in at]
+        # DDPG + HER's size is its budget of environment steps; it is drawn at the
+        # simulator calls it used (steps, episode starts and goals drawn)
+        xs = [np.mean([r.get("samples", r["size"]) for r in rs]) for rs in at]
+        ax.plot(xs, [np.mean(v) for v in vals], "o-", color=colors[name], label=name)
+        if any(len(v) > 1 for v in vals):
+            ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals],
+                            color=colors[name], alpha=0.2)
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.set_xlabel("training samples (simulator calls for DDPG + HER)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+
+
 def plot_learning_curves(rows, path, title=None):
     """The Fig. 9 style plot: mean re-simulated error (cm) vs training size, left
     the paper's four methods, right all of them; bands span the seeds (min to max)."""
+    names = list(dict.fromkeys(r["method"] for r in rows))
+    return _plot_panels([("the paper's methods", rows, [n for n in names if n in PAPER_METHODS]),
+                         ("and beyond it", rows, names)], names, path, title)
+
+
+def _plot_panels(panels, names, path, title):
+    """One row of learning-curve panels [(title, rows, methods shown)], shared error axis."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    names = list(dict.fromkeys(r["method"] for r in rows))
-    panels = [("the paper's methods", [n for n in names if n in PAPER_METHODS]),
-              ("and beyond it", names)]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
     colors = {n: f"C{i}" for i, n in enumerate(names)}
-    for ax, (label, shown) in zip(axes, panels):
-        for name in shown:
-            sizes = sorted({r["size"] for r in rows if r["method"] == name})
-            at = [[r for r in rows if r["method"] == name and r["size"] == s] for s in sizes]
-            vals = [[r["mean_cm"] for r in rs] for rs in at]
-            # DDPG + HER's size is its budget of environment steps; it is drawn at the
-            # simulator calls it used (steps, episode starts and goals drawn)
-            xs = [np.mean([r.get("samples", r["size"]) for r in rs]) for rs in at]
-            ax.plot(xs, [np.mean(v) for v in vals], "o-", color=colors[name], label=name)
-            if any(len(v) > 1 for v in vals):
-                ax.fill_between(xs, [min(v) for v in vals], [max(v) for v in vals],
-                                color=colors[name], alpha=0.2)
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_title(label)
-        ax.set_xlabel("training samples (simulator calls for DDPG + HER)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=8)
-    axes[0].set_ylabel("mean fingertip error after re-simulation (cm)")
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), sharey=True, squeeze=False)
+    for ax, (label, rows, shown) in zip(axes[0], panels):
+        _draw_curves(ax, rows, shown, colors, label)
+    axes[0][0].set_ylabel("mean fingertip error after re-simulation (cm)")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_hands_side_by_side(curves: dict, path, title=None):
+    """Fig. 9 of several hands side by side: ``curves`` is {panel title: rows} (the rows
+    of :func:`compare`), one panel each, every method drawn as in
+    :func:`plot_learning_curves`; the error axes are shared so that hands compare.
+
+    Example
+    -------
+    >>> import json, tempfile, os
+    >>> from foamlab.hands import DATA_DIR
+    >>> rows = json.load(open(os.path.join(DATA_DIR, "ik_fig9_100k.json")))["rows"]
+    >>> out = os.path.join(tempfile.mkdtemp(), "both.png")
+    >>> plot_hands_side_by_side({"four-finger": rows, "again": rows}, out) == out
+    True
+    """
+    if not curves:
+        raise ValueError("curves must name at least one hand's rows")
+    names = list(dict.fromkeys(r["method"] for rows in curves.values() for r in rows))
+    return _plot_panels([(label, rows, names) for label, rows in curves.items()], names, path, title)
 
 
 def write_results(rows, out_dir, metadata):

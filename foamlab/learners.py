@@ -379,7 +379,12 @@ class DDPGHER(_Learner):
     Parameters follow the paper's setting where it gives one; the rest are
     stable-baselines3 defaults: ``max_steps`` actions per episode, each changing the
     activations by up to ``step_size``; ``n_sampled_goal`` relabelled goals per
-    transition with the "future" strategy.
+    transition with the "future" strategy. What the paper leaves open, for the
+    ordering experiment (:mod:`foamlab.ordering`): ``goal_units`` ("m": goals as
+    absolute fingertip positions in metres; "cm_from_rest": in centimetres from the
+    rest pose, scaled like the observation), ``action`` ("delta" or "absolute", see
+    :class:`foamlab.rl.FoamHandGoalEnv`) and ``net_arch`` (hidden layers of actor and
+    critic; None: stable-baselines3's [400, 300]).
 
     Example
     -------
@@ -397,11 +402,13 @@ class DDPGHER(_Learner):
 
     def __init__(self, simulator=None, total_timesteps=20000, max_steps=5, step_size=0.25,
                  n_sampled_goal=4, learning_starts=200, batch_size=256, seed=0, low=0.0, high=1.0,
-                 checkpoints=(), training_goals=True, save_dir=None):
+                 checkpoints=(), training_goals=True, save_dir=None, goal_units="m", action="delta",
+                 net_arch=None):
         self.simulator, self.total_timesteps, self.max_steps = simulator, total_timesteps, max_steps
         self.step_size, self.n_sampled_goal, self.learning_starts = step_size, n_sampled_goal, learning_starts
         self.batch_size, self.seed, self.low, self.high = batch_size, seed, low, high
         self.checkpoints, self.training_goals, self.save_dir = checkpoints, training_goals, save_dir
+        self.goal_units, self.action, self.net_arch = goal_units, action, net_arch
 
     def _env(self, simulator, goal_pool=None, reservoir_size=20000):
         from .rl import FoamHandGoalEnv
@@ -409,7 +416,8 @@ class DDPGHER(_Learner):
         if self.simulator is None:
             raise ValueError("DDPGHER learns by acting on a simulator: DDPGHER(simulator=foamlab.Simulator(hand))")
         return FoamHandGoalEnv(simulator, self.max_steps, self.step_size, self.low, self.high,
-                               goal_pool=goal_pool, seed=self.seed, reservoir_size=reservoir_size)
+                               goal_pool=goal_pool, seed=self.seed, reservoir_size=reservoir_size,
+                               goal_units=self.goal_units, action=self.action)
 
     def _stops(self):
         total = int(self.total_timesteps)
@@ -434,8 +442,10 @@ class DDPGHER(_Learner):
         resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[-1])
         if resumed is None:
             n_t = self.env_.action_space.shape[0]
+            policy_kwargs = None if self.net_arch is None else {"net_arch": [int(n) for n in self.net_arch]}
             self.model_ = DDPG(
                 "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
+                policy_kwargs=policy_kwargs,
                 learning_starts=self.learning_starts,
                 action_noise=NormalActionNoise(np.zeros(n_t), 0.2 * np.ones(n_t)),
                 replay_buffer_class=HerReplayBuffer,
@@ -463,8 +473,13 @@ class DDPGHER(_Learner):
         """What a saved run must share with this fit to be continued by it."""
         import hashlib
 
-        params = {k: v for k, v in self.get_params().items()
-                  if k not in ("simulator", "total_timesteps", "checkpoints", "save_dir")}
+        # the setup options added later count only where they differ from their defaults,
+        # so that runs saved before them still resume
+        later = {"goal_units": "m", "action": "delta", "net_arch": None}
+        params = {k: (list(v) if k == "net_arch" and v is not None else v)
+                  for k, v in self.get_params().items()
+                  if k not in ("simulator", "total_timesteps", "checkpoints", "save_dir")
+                  and not (k in later and v == later[k])}
         goal_digest = hashlib.sha1(np.ascontiguousarray(goals).tobytes()).hexdigest() \
             if self.training_goals else None
         sim = self.simulator

@@ -24,13 +24,25 @@ from gymnasium import spaces
 
 from .datasets import _Reservoir, _solve_warm, tendon_groups
 
-__all__ = ["FoamHandGoalEnv", "save_training", "load_training"]
+__all__ = ["FoamHandGoalEnv", "save_training", "load_training", "GOAL_UNITS", "ACTIONS"]
+
+#: goal coordinates: absolute metres (the paper leaves this open), or centimetres from
+#: the rest pose (the observation's scaling)
+GOAL_UNITS = ("m", "cm_from_rest")
+#: actions: activation changes of up to step_size, or the activations themselves
+ACTIONS = ("delta", "absolute")
 
 
 class FoamHandGoalEnv(gym.Env):
     """Goal-conditioned environment: dict observation with ``observation``
     (activations and fingertips), ``achieved_goal`` and ``desired_goal`` (flattened
-    fingertips, metres).
+    fingertips: absolute, in metres with ``goal_units="m"``; in centimetres from the
+    rest pose with ``goal_units="cm_from_rest"``, scaled like the observation).
+    :meth:`set_goal` and ``goal_pool`` take fingertips in metres either way.
+
+    ``action="delta"`` (default): each action changes the activations by up to
+    ``step_size`` per tendon; ``action="absolute"``: an action in [-1, 1] is mapped
+    onto [low, high] and sets the activations outright.
 
     ``n_simulations`` counts the samples that put reinforcement learning on the same
     axis as the supervised learners: every simulator solve, and every goal drawn from
@@ -50,10 +62,17 @@ class FoamHandGoalEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, simulator, max_steps=5, step_size=0.25, low=0.0, high=1.0,
-                 goal_pool=None, seed=None, reservoir_size=20000):
+                 goal_pool=None, seed=None, reservoir_size=20000, goal_units="m", action="delta"):
         super().__init__()
         self.sim, self.max_steps, self.step_size = simulator, int(max_steps), float(step_size)
         self.low, self.high = low, high
+        if goal_units not in GOAL_UNITS:
+            raise ValueError(f"goal_units must be one of {', '.join(GOAL_UNITS)}, got {goal_units!r}")
+        if action not in ACTIONS:
+            raise ValueError(f"action must be one of {', '.join(ACTIONS)}, got {action!r}")
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps must be at least 1, got {max_steps!r}")
+        self.goal_units, self.action = goal_units, action
         n_t, n_g = simulator.hand.n_tendons, 3 * simulator.hand.n_fingers
         self.goal_pool = None if goal_pool is None else np.asarray(goal_pool, float)
         if self.goal_pool is not None and self.goal_pool.shape[1] != n_g:
@@ -61,8 +80,9 @@ class FoamHandGoalEnv(gym.Env):
         # activations in [0, 1] and fingertips in cm from rest; goals in metres (a hand
         # is a few cm, so +-1 m bounds every reachable pose)
         box = lambda n, r: spaces.Box(-r, r, shape=(n,), dtype=np.float32)
+        g = 1.0 if goal_units == "m" else 100.0
         self.observation_space = spaces.Dict({"observation": box(n_t + n_g, 100.0),
-                                              "achieved_goal": box(n_g, 1.0), "desired_goal": box(n_g, 1.0)})
+                                              "achieved_goal": box(n_g, g), "desired_goal": box(n_g, g)})
         self.action_space = spaces.Box(-1.0, 1.0, shape=(n_t,), dtype=np.float32)
         self._rest_tips = simulator.hand.rest_fingertips().ravel()
         self.n_simulations = 0
@@ -86,11 +106,17 @@ class FoamHandGoalEnv(gym.Env):
             self._rest = self._solve(np.zeros(self.sim.hand.n_tendons))
         return self._rest
 
+    def _goal_of(self, tips):
+        """Fingertips (m) in this environment's goal units."""
+        tips = np.asarray(tips, float)
+        return tips if self.goal_units == "m" else (tips - self._rest_tips) * 100.0
+
     def _obs(self):
         tips = self._res.fingertips.ravel()
         rel = (tips - self._rest_tips) * 100.0            # cm from rest: well scaled
         return {"observation": np.concatenate([self._a, rel]).astype(np.float32),
-                "achieved_goal": tips.astype(np.float32), "desired_goal": self._goal.astype(np.float32)}
+                "achieved_goal": self._goal_of(tips).astype(np.float32),
+                "desired_goal": self._goal.astype(np.float32)}
 
     def set_goal(self, goal, start=None):
         """Start an episode toward a given goal (used by DDPGHER.predict)."""
@@ -99,7 +125,7 @@ class FoamHandGoalEnv(gym.Env):
         else:
             self._a = np.asarray(start, float)
             self._res = self._solve(self._a)
-        self._goal = np.asarray(goal, float).ravel()
+        self._goal = self._goal_of(np.asarray(goal, float).ravel())
         self._t = 0
         return self._obs()
 
@@ -120,7 +146,10 @@ class FoamHandGoalEnv(gym.Env):
 
     def step(self, action):
         action = np.clip(np.asarray(action, float), -1.0, 1.0)
-        self._a = np.clip(self._a + self.step_size * action, self.low, self.high)
+        if self.action == "delta":
+            self._a = np.clip(self._a + self.step_size * action, self.low, self.high)
+        else:
+            self._a = self.low + 0.5 * (action + 1.0) * (self.high - self.low)
         res = self._solve(self._a, x0=self._res)
         if res.converged:
             self._res = res
@@ -179,7 +208,8 @@ class FoamHandGoalEnv(gym.Env):
         """Minus the mean fingertip distance in cm; works on batches of goals."""
         d = np.asarray(achieved_goal, float) - np.asarray(desired_goal, float)
         d = d.reshape(d.shape[:-1] + (-1, 3))
-        return -100.0 * np.linalg.norm(d, axis=-1).mean(axis=-1)
+        to_cm = 100.0 if self.goal_units == "m" else 1.0
+        return -to_cm * np.linalg.norm(d, axis=-1).mean(axis=-1)
 
 
 # ------------------------------------------------------------ resumable training

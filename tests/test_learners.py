@@ -185,3 +185,45 @@ def test_a_one_tendon_hand_gets_one_column(make):
     X = np.random.default_rng(0).normal(size=(40, 3)) * 0.01
     Y = np.clip(X @ [[5.0], [10.0], [0.0]] + 0.5, 0, 1)
     assert make().fit(X, Y).predict(X[:4]).shape == (4, 1)
+
+
+def test_goal_units_and_absolute_actions(finger):
+    """The setups of the ordering experiment: goals in cm from rest give the same
+    rewards as goals in metres, and an absolute action sets the activations outright."""
+    from gymnasium.utils.env_checker import check_env
+
+    from foamlab.rl import FoamHandGoalEnv
+
+    sim = foamlab.Simulator(finger)
+    metres = FoamHandGoalEnv(sim, max_steps=2, seed=0)
+    cm = FoamHandGoalEnv(sim.copy(), max_steps=2, seed=0, goal_units="cm_from_rest", action="absolute")
+    check_env(cm, skip_render_check=True)
+    goal = sim.solve(np.full(finger.n_tendons, 0.6)).fingertips.ravel()
+    obs_m, obs_c = metres.set_goal(goal), cm.set_goal(goal)
+    rest = finger.rest_fingertips().ravel()
+    np.testing.assert_allclose(obs_c["desired_goal"], (goal - rest) * 100, atol=1e-4)
+    assert np.abs(obs_c["achieved_goal"]).max() < 1e-3           # rest is the origin
+    r_m = metres.compute_reward(obs_m["achieved_goal"], obs_m["desired_goal"], {})
+    r_c = cm.compute_reward(obs_c["achieved_goal"], obs_c["desired_goal"], {})
+    assert r_m < -0.1 and r_c == pytest.approx(r_m, rel=1e-4)
+    cm.step(np.full(finger.n_tendons, 0.2))                      # -> 0.6 of [0, 1]
+    np.testing.assert_allclose(cm._a, 0.6)
+    _, reward, *_ = cm.step(np.full(finger.n_tendons, 0.2))      # the same again: at the goal
+    assert reward > -0.01
+    with pytest.raises(ValueError, match="goal_units"):
+        FoamHandGoalEnv(sim, goal_units="mm")
+    with pytest.raises(ValueError, match="action"):
+        FoamHandGoalEnv(sim, action="relative")
+
+
+def test_ddpg_her_setup_options_reach_the_policy(finger_data):
+    hand, train, _ = finger_data
+    model = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=30, learning_starts=10,
+                             batch_size=8, net_arch=(16, 8), goal_units="cm_from_rest")
+    model.fit(train.fingertips, train.activations)
+    sizes = [m.out_features for m in model.model_.actor.modules() if hasattr(m, "out_features")]
+    assert sizes == [16, 8, hand.n_tendons]
+    assert model.env_.goal_units == "cm_from_rest"
+    # the saved-run key names only the options that differ from the defaults
+    assert "net_arch" in model._run_key(train.fingertips)["params"]
+    assert "action" not in model._run_key(train.fingertips)["params"]

@@ -1,0 +1,62 @@
+"""The ordering experiment: target kinds, resumable rows, findings and the table."""
+import json
+
+import numpy as np
+import pytest
+
+import foamlab
+from foamlab import ordering
+from foamlab.datasets import generate
+
+
+@pytest.fixture(scope="module")
+def finger_sets(finger):
+    train = generate(finger, 150, seed=0, progress=False)
+    test = generate(finger, 30, seed=1, progress=False)
+    return foamlab.Simulator(finger), train, test
+
+
+def test_target_kinds(finger_sets):
+    sim, train, test = finger_sets
+    T = ordering.target_sets(sim, train, test, 10, sigma=0.05, seed=3)
+    assert set(T) == set(ordering.TARGET_KINDS)
+    np.testing.assert_array_equal(T["held_out"], test.fingertips[:10])
+    # from_training targets are training poses; near_data ones are new but close
+    in_train = lambda t: np.abs(train.fingertips - t).max(axis=1).min()
+    assert max(in_train(t) for t in T["from_training"]) == 0
+    gaps = [in_train(t) for t in T["near_data"]]
+    assert min(gaps) > 0 and np.median(gaps) < 0.01
+    with pytest.raises(ValueError, match="target kinds"):
+        ordering.target_sets(sim, train, test, 5, kinds=("uniform",))
+    with pytest.raises(ValueError, match="converged poses"):
+        ordering.target_sets(sim, train, test, 31, kinds=("held_out",))
+    with pytest.raises(ValueError, match="sigma"):
+        ordering.near_data_activations(train, 5, sigma=0)
+
+
+def test_supervised_rows_resume_and_findings(finger_sets, tmp_path):
+    sim, train, test = finger_sets
+    T = ordering.target_sets(sim, train, test, 8, seed=0)
+    out = tmp_path / "results.json"
+    rows = ordering.run_supervised(train, T, sim, [150], methods=("nn", "ridge"), out=out, progress=None)
+    assert len(rows) == 6 and json.loads(out.read_text())["rows"] == rows
+    # nearest neighbour returns a training pose's activations: exact on from_training targets
+    nn = {r["targets"]: r["mean_mm"] for r in rows if r["method"] == "nn"}
+    assert nn["from_training"] < 1e-3 < nn["held_out"]
+    again = ordering.run_supervised(train, T, sim, [150], methods=("nn", "ridge"), out=out,
+                                    progress=lambda s: pytest.fail("re-ran " + s))
+    assert again == rows
+    f = ordering.findings(rows)
+    assert len(f["nn_vs_ridge"]) == 3
+    assert "from_training" in [c[2] for c in f["nn_beats_ridge"]]
+    table = ordering.markdown_table(rows)
+    assert table.count("\n") == 4 and "from training" in table
+    with pytest.raises(ValueError, match="larger than the training set"):
+        ordering.run_supervised(train, T, sim, [151], methods=("nn",), progress=None)
+
+
+def test_ddpg_setups_are_known():
+    for setup in ordering.DDPG_SETUPS.values():
+        foamlab.learners.DDPGHER(**setup)        # every setup is a valid parameter set
+    with pytest.raises(ValueError, match="setups"):
+        ordering.run_ddpg(None, {}, None, 10, setups=("bigger",))
