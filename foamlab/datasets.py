@@ -112,6 +112,22 @@ class Dataset:
     def n_unconverged(self) -> int:
         return int((~self.converged).sum())
 
+    def head(self, n: int) -> "Dataset":
+        """The first ``n`` poses, as a Dataset of the same hand and settings (the
+        paper's smaller training sets are "extracted in sequence" so).
+
+        Example
+        -------
+        >>> ds = Dataset(np.zeros((5, 2)), np.zeros((5, 3)), np.ones(5, bool), np.zeros(5), np.zeros(5))
+        >>> len(ds.head(3)), len(ds.head(9))
+        (3, 5)
+        """
+        if int(n) != n or n < 1:
+            raise ValueError(f"n must be a positive number of poses, got {n!r}")
+        n = int(n)
+        return Dataset(self.activations[:n], self.fingertips[:n], self.converged[:n], self.iterations[:n],
+                       self.residual[:n], dict(self.metadata, n=min(n, len(self))), self.hand)
+
     def save(self, path) -> Path:
         """Write an NPZ with the arrays and the metadata (as JSON in ``metadata``)."""
         path = Path(path)

@@ -173,6 +173,18 @@ def run_supervised(train: Dataset, targets: dict, simulator, sizes, methods=("nn
     target set by re-simulation. Returns the rows; with ``out`` (a JSON path) each row is
     saved as it comes and rows already there are not run again. MLP seeds train
     jointly (:func:`foamlab.learners.fit_mlps`).
+
+    Example
+    -------
+    >>> import foamlab
+    >>> from foamlab.datasets import generate
+    >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+    >>> train = generate(sim.hand, 40, seed=0, progress=False)
+    >>> test = generate(sim.hand, 5, seed=1, progress=False)
+    >>> targets = target_sets(sim, train, test, 5, kinds=("held_out", "from_training"))
+    >>> rows = run_supervised(train, targets, sim, [40], methods=("nn",), progress=None)
+    >>> [(r["targets"], r["mean_mm"] < 1e-3) for r in rows]
+    [('held_out', False), ('from_training', True)]
     """
     from .ik import evaluate
 
@@ -278,6 +290,15 @@ def findings(rows) -> dict:
     "nn_vs_ridge": every such comparison, "ddpg_beats_mlp": [(hand, high, targets, setup,
     steps, ddpg_mm, mlp_mm at the largest size), ...], "ddpg_vs_mlp": every one}; means
     over seeds.
+
+    Example
+    -------
+    >>> row = lambda method, kind, mm: {"hand": "h", "high": 1.0, "targets": kind, "method": method,
+    ...                                 "size": 1000, "seed": 0, "mean_mm": mm}
+    >>> f = findings([row("nn", "held_out", 9.0), row("ridge", "held_out", 5.0),
+    ...               row("nn", "from_training", 0.0), row("ridge", "from_training", 5.0)])
+    >>> [c[2] for c in f["nn_beats_ridge"]], len(f["nn_vs_ridge"])
+    (['from_training'], 2)
     """
     sup = _mean_by([r for r in rows if r["method"] != "ddpg_her"], ("hand", "high", "targets", "size", "method"))
     cmp_nr = []
@@ -300,7 +321,15 @@ def findings(rows) -> dict:
 def markdown_table(rows) -> str:
     """The supervised results as a markdown table: one line per hand, range, target
     kind and size; mean re-simulated fingertip error (mm) per method (MLP: mean of its
-    seeds), and which of nearest neighbour and ridge wins."""
+    seeds), and which of nearest neighbour and ridge wins.
+
+    Example
+    -------
+    >>> rows = [{"hand": "h", "high": 1.0, "targets": "held_out", "method": m, "size": 1000,
+    ...          "seed": 0, "mean_mm": v} for m, v in (("nn", 9.0), ("ridge", 5.0))]
+    >>> print(markdown_table(rows).splitlines()[-1])
+    | h | [0, 1] | held out | 1,000 | 9.00 | 5.00 | ridge |
+    """
     sup = _mean_by([r for r in rows if r["method"] != "ddpg_her"], ("hand", "high", "targets", "size", "method"))
     methods = [m for m in ("nn", "ridge", "mlp", "local_linear") if any(k[4] == m for k in sup)]
     lines = ["| hand | activations | targets | poses | " + " | ".join(methods) + " | NN vs ridge |",

@@ -1,5 +1,6 @@
 """The ordering experiment: target kinds, resumable rows, findings and the table."""
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -60,3 +61,27 @@ def test_ddpg_setups_are_known():
         foamlab.learners.DDPGHER(**setup)        # every setup is a valid parameter set
     with pytest.raises(ValueError, match="setups"):
         ordering.run_ddpg(None, {}, None, 10, setups=("bigger",))
+
+
+def test_the_recorded_experiment_covers_both_hands_ranges_and_setups():
+    rows = ordering.load_rows(Path(foamlab.hands.DATA_DIR) / "ik_ordering.json")
+    sup = [r for r in rows if r["method"] != "ddpg_her"]
+    assert {r["hand"] for r in sup} == {"four_finger", "anthropomorphic"}
+    assert {(r["hand"], r["high"]) for r in sup} >= {("four_finger", 1.0), ("four_finger", 0.5),
+                                                     ("anthropomorphic", 1.0)}
+    assert {r["targets"] for r in sup} == set(ordering.TARGET_KINDS)
+    assert {r["setup"] for r in rows if r["method"] == "ddpg_her"} == set(ordering.DDPG_SETUPS)
+    assert all(r["unconverged"] == 0 for r in rows)
+    f = ordering.findings(rows)
+    # nearest neighbour returns a training pose exactly: it must win on its own training poses
+    assert all(nn < 1e-3 for hand, high, kind, size, nn, _ in f["nn_vs_ridge"]
+               if kind == "from_training" and size == max(r["size"] for r in sup
+                                                          if r["hand"] == hand and r["high"] == high))
+
+
+def test_the_shipped_anthropomorphic_test_set_is_of_the_shipped_hand():
+    from foamlab.datasets import Dataset
+
+    test = Dataset.load(Path(foamlab.hands.DATA_DIR) / "anthropomorphic_test_1k.npz")
+    test.check_hand(foamlab.hands.anthropomorphic())
+    assert len(test) == 1000 and test.converged.all() and test.metadata["seed"] == 11
