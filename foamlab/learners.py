@@ -8,7 +8,8 @@ in metres.
 - :class:`NearestNeighbor`, :class:`Ridge`, :class:`MLP`: the paper's learned methods;
 - :class:`LocalLinear`: an affine fit on the k nearest training poses (beyond the paper);
 - :class:`SimulationRefined`: any learner's guess refined by bounded Levenberg-Marquardt
-  on the simulator itself, using :meth:`foamlab.Simulator.fingertip_jacobian`.
+  on the simulator itself, using :meth:`foamlab.Simulator.fingertip_jacobian`, each
+  query warm-started from the poses solved for the earlier ones.
 
 - :class:`DDPGHER`: the paper's reinforcement learner, stable-baselines3's DDPG with a
   hindsight experience replay buffer on :class:`foamlab.rl.FoamHandGoalEnv`.
@@ -277,19 +278,51 @@ class SimulationRefined(_Learner):
     on the simulator: minimise |fingertips(a) - target|^2 over a in [low, high] with
     the implicit-function Jacobian of :meth:`foamlab.Simulator.fingertip_jacobian`.
 
-    ``fit`` fits the base learner; ``predict`` refines each target until the largest
-    fingertip error is below ``tol`` (m) or ``max_iter`` steps. ``last_errors_``
-    holds the final mean fingertip distance per target (m).
+    ``fit`` fits the base learner (:class:`LocalLinear` unless ``base`` is given);
+    ``predict`` refines each target until every fingertip coordinate is within
+    ``tol`` (m) or ``max_iter`` steps. ``last_errors_`` holds the final mean fingertip
+    distance per target (m).
+
+    Each step solves the bound-constrained linearised problem (scipy's
+    ``lsq_linear``), so a step that reaches a bound still moves the other
+    activations as far as they should go (clipping an unconstrained step does not).
+    A tendon that is slack at the current pose has a zero Jacobian column, so every
+    trial lifts such tendons to where they just start to pull: the pose barely
+    changes, and the next Jacobian says what pulling them would do.
+
+    With ``warm_start`` every pose solved is kept (:class:`foamlab.warmstart.Reservoir`,
+    the latest ``reservoir_size``) and each query's first solve starts from the
+    patchwork guess built from them instead of from rest (on the anthropomorphic
+    hand a solve from rest takes about 60 Newton steps): queries get faster as
+    they go.
+
+    Example
+    -------
+    >>> import foamlab, numpy as np
+    >>> from foamlab.datasets import generate
+    >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+    >>> train = generate(sim.hand, 60, seed=0, progress=False)
+    >>> target = sim.solve(np.full(10, 0.4)).fingertips.ravel()
+    >>> ik = SimulationRefined(sim).fit(train.fingertips, train.activations)
+    >>> a = ik.predict(target[None])
+    >>> bool(ik.last_errors_[0] < 1e-5)          # within 10 um of the target
+    True
     """
 
-    def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0):
+    def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
+                 warm_start=True, reservoir_size=5000):
         self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
         self.low, self.high = low, high
+        self.warm_start, self.reservoir_size = warm_start, reservoir_size
 
     def fit(self, fingertips, activations):
+        from .warmstart import Reservoir, tendon_groups
+
         X, Y = _check_xy(fingertips, activations)
-        self.base_ = (self.base if self.base is not None else NearestNeighbor(self.low, self.high))
+        self.base_ = (self.base if self.base is not None else LocalLinear(low=self.low, high=self.high))
         self.base_.fit(X, Y)
+        self.reservoir_ = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
+                           if self.warm_start else None)
         self.n_features_in_ = X.shape[1]
         return self
 
@@ -302,50 +335,70 @@ class SimulationRefined(_Learner):
         self.last_errors_ = errors
         return A
 
-    def _tighten(self, a, res):
-        """Make slack tendons just taut (at the activation where they start to pull,
-        plus 1e-6): the pose barely changes, but their Jacobian columns, zero while
-        slack, now tell Levenberg-Marquardt what pulling them would do."""
+    def _first_solve(self, a):
+        from .warmstart import solve_warm
+
+        if self.reservoir_ is None:
+            return self.simulator.solve(a)
+        return solve_warm(self.simulator, a, self.reservoir_)[0]
+
+    def _keep(self, res):
+        if self.reservoir_ is not None:
+            self.reservoir_.add(res)
+
+    def _taut(self, a, res):
+        """``a`` with every tendon slack at ``res`` lifted to where it starts to pull
+        (plus 1e-6), where that is within the range."""
         sim = self.simulator
         threshold = (1.0 - res.tendon_lengths / sim.rest_lengths) / sim.max_contraction + 1e-6
-        slack = (res.tendon_tensions <= 0) & (threshold <= self.high) & (threshold > a)
-        if not slack.any():
-            return a, res
-        a = a.copy()
-        a[slack] = threshold[slack]
-        tightened = sim.solve(a, x0=res)
-        return (a, tightened) if tightened.converged else (a, res)
+        lift = (res.tendon_tensions <= 0) & (threshold <= self.high) & (threshold > a)
+        return np.where(lift, threshold, a)
+
+    def _step(self, J, r, a, lam):
+        """The damped step that minimises |J s + r|^2 + lam |D s|^2 within the bounds,
+        D = diag(J^T J)^(1/2) (Marquardt's scaling)."""
+        from scipy.optimize import lsq_linear
+
+        damping = np.sqrt(lam * np.einsum("ij,ij->j", J, J) + 1e-12)
+        M = np.vstack([J, np.diag(damping)])
+        rhs = np.concatenate([-r, np.zeros(a.size)])
+        lo, hi = self.low - a, self.high - a
+        return lsq_linear(M, rhs, bounds=(np.minimum(lo, 0.0) - 1e-15, np.maximum(hi, 0.0) + 1e-15)).x
 
     def _refine(self, a, target):
+        # not foamlab.posing.gauss_newton: that one keeps tendons that barely move the
+        # targets still (uniform damping with a floor, right for posing one fingertip);
+        # fitting every fingertip at once needs each tendon to move as far as the linear
+        # model asks. Measured on 12 anthropomorphic targets: gauss_newton with column
+        # scaling needed 3-35 solves and ended up to 0.20 mm away, this loop 3-29 and
+        # at most 0.006 mm
         sim = self.simulator
-        n_f = target.size // 3
-        res = sim.solve(a)
-        a, res = self._tighten(a, res)
+        res = self._first_solve(a)
+        lifted = self._taut(a, res)
+        if np.any(lifted != a):
+            trial = sim.solve(lifted, x0=res)
+            if trial.converged:
+                a, res = lifted, trial
+        self._keep(res)
         r = res.fingertips.ravel() - target
-        cost = float(r @ r)
-        lam = 1e-3
+        cost, lam = float(r @ r), 1e-3
         for _ in range(self.max_iter):
             if np.abs(r).max() < self.tol:
                 break
             J = sim.fingertip_jacobian(res)
-            JTJ, g = J.T @ J, J.T @ r
-            improved = False
             for _ in range(8):
-                step = -np.linalg.solve(JTJ + lam * (np.diag(np.diag(JTJ)) + 1e-12 * np.eye(len(a))), g)
-                a_new = np.clip(a + step, self.low, self.high)   # projected onto the bounds
+                a_new = self._taut(np.clip(a + self._step(J, r, a, lam), self.low, self.high), res)
                 trial = sim.solve(a_new, x0=res)
                 r_new = trial.fingertips.ravel() - target
                 if trial.converged and float(r_new @ r_new) < cost:
-                    a, res = self._tighten(a_new, trial)
-                    r = res.fingertips.ravel() - target
-                    cost = float(r @ r)
-                    lam = max(lam / 3, 1e-9)
-                    improved = True
+                    a, res, r = a_new, trial, r_new
+                    cost, lam = float(r @ r), max(lam / 3, 1e-9)
+                    self._keep(res)
                     break
                 lam *= 10
-            if not improved:
+            else:
                 break
-        return a, float(np.linalg.norm(r.reshape(n_f, 3), axis=1).mean())
+        return a, float(np.linalg.norm(r.reshape(-1, 3), axis=1).mean())
 
 
 class DDPGHER(_Learner):

@@ -219,16 +219,15 @@ def run_supervised(train: Dataset, targets: dict, simulator, sizes, methods=("nn
 
 
 def _fit_supervised(method, X, Y, seeds, low, high):
-    if method == "nn":
-        return [L.NearestNeighbor(low=low, high=high).fit(X, Y)]
-    if method == "ridge":
-        return [L.Ridge(low=low, high=high).fit(X, Y)]
+    from .ik import METHODS
+
     if method == "mlp":
-        # the MLP's tanh output spans the dataset's range
+        # the seeds train as one batched network; the tanh output spans the dataset's range
         return L.fit_mlps(X, Y, seeds=seeds, low=low, high=high)
-    if method == "local_linear":
-        return [L.LocalLinear(low=low, high=high).fit(X, Y)]
-    raise ValueError(f"unknown supervised method {method!r}: choose from nn, ridge, mlp, local_linear")
+    if method not in ("nn", "ridge", "local_linear"):
+        raise ValueError(f"unknown supervised method {method!r}: choose from nn, ridge, mlp, local_linear")
+    make, _ = METHODS[method]
+    return [make(None, 0, len(X)).set_params(low=low, high=high).fit(X, Y)]
 
 
 def run_ddpg(train: Dataset, targets: dict, simulator, budget, setups=tuple(DDPG_SETUPS), seeds=(0,),
@@ -373,9 +372,10 @@ def main(argv=None):
     if args.command == "table":
         rows = [r for f in args.folders for r in load_rows(Path(f) / "results.json")]
         print(markdown_table(rows))
-        for k, v in findings(rows).items():
+        found = findings(rows)
+        for k, v in found.items():
             if k.endswith("beats_ridge") or k.endswith("beats_mlp"):
-                print(f"{k}: {len(v)} of {len(findings(rows)[k.replace('beats', 'vs')])}")
+                print(f"{k}: {len(v)} of {len(found[k.replace('beats', 'vs')])}")
                 for c in v:
                     print("   ", c)
         return 0

@@ -5,7 +5,7 @@ fingertips of random activations, solved, or a pose drawn from a pool of solved 
 (a training set). Each action changes the activations by up to ``step_size`` per
 tendon; the simulator gives the new fingertips, warm-started like dataset generation
 from a patchwork of the equilibria this environment has already solved
-(:func:`foamlab.datasets.tendon_groups`): on random actions a step took 49 ms from
+(:func:`foamlab.warmstart.tendon_groups`): on random actions a step took 49 ms from
 the previous pose alone and 20 ms once 2,000 equilibria were kept. Every solve is to the full
 tolerance: the warm start changes the time, not the answer.
 The reward is minus the mean fingertip distance in centimetres, vectorised so that
@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .datasets import _Reservoir, _solve_warm, tendon_groups
+from .warmstart import Reservoir, solve_warm, tendon_groups
 
 __all__ = ["FoamHandGoalEnv", "save_training", "load_training", "GOAL_UNITS", "ACTIONS"]
 
@@ -91,13 +91,13 @@ class FoamHandGoalEnv(gym.Env):
         self._reservoir = self._rest = None
 
     def _new_reservoir(self):
-        return _Reservoir(self._reservoir_size, *tendon_groups(self.sim))
+        return Reservoir(self._reservoir_size, *tendon_groups(self.sim))
 
     def _solve(self, a, x0=None):
         if self._reservoir is None:
             self._reservoir = self._new_reservoir()
         self.n_simulations += 1
-        res, _ = _solve_warm(self.sim, np.asarray(a, float), self._reservoir, x0, np.inf)
+        res, _ = solve_warm(self.sim, np.asarray(a, float), self._reservoir, x0, np.inf)
         self._reservoir.add(res)
         return res
 

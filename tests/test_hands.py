@@ -186,7 +186,7 @@ def test_tendon_groups_follow_the_fingers(anthro_sim):
     """Warm starts of a dataset patch each finger from its own nearest poses: the groups
     must be the fingers (one slack tendon or the palm's shared motion merged all 17
     tendons into one group before, and 66 of 80 poses were then solved from rest)."""
-    from foamlab.datasets import tendon_groups
+    from foamlab.warmstart import tendon_groups
 
     groups, weights = tendon_groups(anthro_sim)
     names = anthro_sim.hand.tendon_names

@@ -67,6 +67,43 @@ def test_local_linear_beats_nearest_neighbour_and_refinement_beats_both(finger_d
     np.testing.assert_allclose(refined.last_errors_.mean(), err["refined"], rtol=1e-3, atol=1e-8)
 
 
+def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    from_rest = []
+    solve = sim.solve
+
+    def counting_solve(a, x0=None, **kw):
+        if x0 is None:
+            from_rest.append(np.asarray(a).copy())
+        return solve(a, x0=x0, **kw)
+
+    sim.solve = counting_solve
+    refined = learners.SimulationRefined(sim).fit(train.fingertips, train.activations)
+    from_rest.clear()                                   # fit solved one pose for the tendon groups
+    refined.predict(test.fingertips[:1])
+    assert len(from_rest) == 1 and refined.reservoir_.count >= 2
+    refined.predict(test.fingertips[1:6])
+    assert len(from_rest) == 1                          # later queries start from kept poses
+    assert refined.last_errors_.max() < 1e-4
+    cold = learners.SimulationRefined(sim, warm_start=False).fit(train.fingertips, train.activations)
+    from_rest.clear()
+    cold.predict(test.fingertips[1:3])
+    assert len(from_rest) == 2 and cold.reservoir_ is None
+
+
+def test_a_refinement_step_at_a_bound_still_moves_the_other_activations():
+    refined = learners.SimulationRefined(simulator=None)         # the step needs no simulator
+    J = np.array([[1.0, 1.0], [0.0, 0.2]])
+    r = np.array([-1.0, 0.0])                           # wants s0 + s1 = 1, s1 small
+    a = np.array([0.95, 0.2])                           # s0 can only go up by 0.05
+    step = refined._step(J, r, a, lam=1e-9)
+    assert np.all(a + step <= 1.0 + 1e-12) and np.all(a + step >= -1e-12)
+    free = -np.linalg.solve(J.T @ J + 1e-9 * np.diag(np.diag(J.T @ J)), J.T @ r)
+    clipped = np.clip(a + free, 0.0, 1.0) - a
+    assert np.linalg.norm(J @ step + r) < 0.5 * np.linalg.norm(J @ clipped + r)
+
+
 def test_mlp_training_lowers_its_loss(finger_data):
     _, train, _ = finger_data
     mlp = learners.MLP(epochs=8, seed=1).fit(train.fingertips, train.activations)

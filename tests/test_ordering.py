@@ -56,6 +56,28 @@ def test_supervised_rows_resume_and_findings(finger_sets, tmp_path):
         ordering.run_supervised(train, T, sim, [151], methods=("nn",), progress=None)
 
 
+def test_supervised_learners_keep_the_conditions_range(finger_sets):
+    _, train, _ = finger_sets
+    X, Y = train.fingertips, 0.5 * train.activations          # as if sampled in [0, 0.5]
+    for method in ("nn", "ridge", "local_linear", "mlp"):
+        model = ordering._fit_supervised(method, X, Y, [0], 0.0, 0.5)[0]
+        assert (model.low, model.high) == (0.0, 0.5)
+        assert model.predict(X[:20] + 0.01).max() <= 0.5
+    with pytest.raises(ValueError, match="unknown supervised method 'ddpg_her'"):
+        ordering._fit_supervised("ddpg_her", X, Y, [0], 0.0, 1.0)
+
+
+def test_table_command_prints_the_table_and_findings(finger_sets, tmp_path, capsys):
+    sim, train, test = finger_sets
+    T = ordering.target_sets(sim, train, test, 6, seed=0)
+    ordering.run_supervised(train, T, sim, [150], methods=("nn", "ridge"), out=tmp_path / "results.json",
+                            progress=None)
+    assert ordering.main(["table", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "from training" in out and out.count("\n|") >= 4          # the table's rows
+    assert "nn_beats_ridge: " in out and " of 3" in out
+
+
 def test_ddpg_setups_are_known():
     for setup in ordering.DDPG_SETUPS.values():
         foamlab.learners.DDPGHER(**setup)        # every setup is a valid parameter set
