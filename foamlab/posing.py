@@ -21,8 +21,8 @@ Two ways to pose a hand by its nodes:
   activations, with the implicit-function Jacobian of
   :meth:`foamlab.Simulator.node_jacobian`. It reports how close the routing gets and
   says whether it can reach the pose. It works for any set of nodes and fingertips
-  with weights; :class:`foamlab.learners.SimulationRefined` (fingertips only, refining
-  a learner's guess) is left as it is.
+  with weights; :class:`foamlab.learners.SimulationRefined` (every fingertip at once,
+  refining a learner's guess) keeps its own loop, with every tendon free.
 
 Example
 -------
