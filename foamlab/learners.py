@@ -280,7 +280,8 @@ class SimulationRefined(_Learner):
 
     ``fit`` fits the base learner (:class:`LocalLinear` unless ``base`` is given);
     ``predict`` refines each target until every fingertip coordinate is within
-    ``tol`` (m) or ``max_iter`` steps. ``last_errors_`` holds the final mean fingertip
+    ``tol`` (m), for ``max_iter`` steps at most, or until it stalls (two steps in a
+    row that shorten the error by less than ``FLAT_GAIN`` of it). ``last_errors_`` holds the final mean fingertip
     distance per target (m).
 
     Each step solves the bound-constrained linearised problem (scipy's
@@ -308,6 +309,10 @@ class SimulationRefined(_Learner):
     >>> bool(ik.last_errors_[0] < 1e-5)          # within 10 um of the target
     True
     """
+
+    #: an accepted step that shortens the fingertip error by less than this fraction
+    #: of it is flat; two flat steps in a row end the refinement
+    FLAT_GAIN = 1e-3
 
     def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
                  warm_start=True, reservoir_size=5000):
@@ -381,9 +386,9 @@ class SimulationRefined(_Learner):
                 a, res = lifted, trial
         self._keep(res)
         r = res.fingertips.ravel() - target
-        cost, lam = float(r @ r), 1e-3
+        cost, lam, flat = float(r @ r), 1e-3, 0
         for _ in range(self.max_iter):
-            if np.abs(r).max() < self.tol:
+            if np.abs(r).max() < self.tol or flat >= 2:
                 break
             J = sim.fingertip_jacobian(res)
             for _ in range(8):
@@ -391,6 +396,10 @@ class SimulationRefined(_Learner):
                 trial = sim.solve(a_new, x0=res)
                 r_new = trial.fingertips.ravel() - target
                 if trial.converged and float(r_new @ r_new) < cost:
+                    # stalled: two steps in a row that shorten |r| by under FLAT_GAIN of
+                    # it (one target crept from 44.45 to 44.41 um in 16 steps, 3 s)
+                    gain = 1.0 - np.sqrt(float(r_new @ r_new) / cost)
+                    flat = flat + 1 if gain < self.FLAT_GAIN else 0
                     a, res, r = a_new, trial, r_new
                     cost, lam = float(r @ r), max(lam / 3, 1e-9)
                     self._keep(res)

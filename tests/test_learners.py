@@ -92,6 +92,23 @@ def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_d
     assert len(from_rest) == 2 and cold.reservoir_ is None
 
 
+def test_refinement_stops_when_it_stalls(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    jacobians = []
+    jacobian = sim.fingertip_jacobian
+    sim.fingertip_jacobian = lambda res: jacobians.append(1) or jacobian(res)
+    refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor(), tol=1e-12)
+    refined.fit(train.fingertips, train.activations)
+    refined.FLAT_GAIN = 0.0                                 # never flat: runs to max_iter or no progress
+    refined.predict(test.fingertips[:1])
+    patient = len(jacobians)
+    jacobians.clear()
+    refined.FLAT_GAIN = 0.999                               # every step flat: two steps, then stop
+    refined.predict(test.fingertips[:1])
+    assert len(jacobians) == 2 < patient
+
+
 def test_a_refinement_step_at_a_bound_still_moves_the_other_activations():
     refined = learners.SimulationRefined(simulator=None)         # the step needs no simulator
     J = np.array([[1.0, 1.0], [0.0, 0.2]])
