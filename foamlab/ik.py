@@ -26,7 +26,7 @@ from . import learners as L
 from .datasets import Dataset, _chain_order
 
 __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand",
-           "merge", "summary_table", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]
+           "merge", "summary_table", "format_summary", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
 #: is its budget of environment steps; its rows also record the simulator calls it
@@ -593,6 +593,31 @@ def summary_table(rows, sizes=None):
     return {m: {n: {k: float(np.mean([r[k] for r in rs]))
                     for k in ("mean_mm", "median_mm", "p95_mm", "query_ms")} | {"seeds": len(rs)}
                 for n, rs in sorted(by.items())} for m, by in table.items()}
+
+
+def format_summary(summary, skip=()):
+    """The text table of a :func:`summary_table`: one line per method, one column per
+    training size, each cell "mean / p95" in mm ("-" where a method has no row at
+    that size). Methods named in ``skip`` are left out, and so are sizes only they have.
+
+    Example
+    -------
+    >>> rows = [{"method": "nn", "size": 100, "mean_mm": 9.5, "median_mm": 9.0, "p95_mm": 13.0,
+    ...          "query_ms": 0.1},
+    ...         {"method": "ridge", "size": 1000, "mean_mm": 4.25, "median_mm": 4.0,
+    ...          "p95_mm": 6.0, "query_ms": 0.1}]
+    >>> print(format_summary(summary_table(rows)))
+    method                         100               1,000
+    nn                  9.500 / 13.000                   -
+    ridge                            -      4.250 /  6.000
+    """
+    kept = {m: by for m, by in summary.items() if m not in skip}
+    sizes = sorted({n for by in kept.values() for n in by})
+    lines = [f"{'method':14s}" + "".join(f"{n:>20,d}" for n in sizes)]
+    for m, by in kept.items():
+        lines.append(f"{m:14s}" + "".join(f"{by[n]['mean_mm']:11.3f} /{by[n]['p95_mm']:7.3f}" if n in by
+                                          else f"{'-':>20s}" for n in sizes))
+    return "\n".join(lines)
 
 
 def _ints(text):

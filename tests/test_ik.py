@@ -187,3 +187,15 @@ def test_seeds_run_apart_then_merge(tmp_path):
     ik.compare(other, test, tmp_path / "o", ["nn"], [15], n_seeds=1, progress=None)
     with pytest.raises(ValueError, match="other data"):
         ik.merge(tmp_path / "all", [tmp_path / "o"])
+
+
+def test_format_summary_averages_seeds_and_skips_methods_with_their_sizes():
+    row = lambda m, n, mean, p95: {"method": m, "size": n, "mean_mm": mean, "median_mm": mean,
+                                   "p95_mm": p95, "query_ms": 1.0}
+    rows = [row("mlp", 1000, 3.0, 5.0), row("mlp", 1000, 4.0, 7.0), row("ridge", 10000, 4.2, 6.0),
+            row("ddpg_her", 100000, 14.0, 22.0)]
+    lines = ik.format_summary(ik.summary_table(rows), skip=("ddpg_her",)).splitlines()
+    assert lines[0].split() == ["method", "1,000", "10,000"]          # no 100,000 column
+    assert lines[1].split() == ["mlp", "3.500", "/", "6.000", "-"]    # mean of two seeds
+    assert lines[2].split() == ["ridge", "-", "4.200", "/", "6.000"]
+    assert len(lines) == 3
