@@ -228,8 +228,11 @@ class LabPage:
         outputs = self.page.evaluate("""() => {
             const out = [];
             for (const o of document.querySelectorAll('.jp-OutputArea-output')) {
-              const t = o.innerText || '';
-              if (o.dataset.mimeType === 'application/vnd.jupyter.error' || /Traceback|Error displaying widget/.test(t))
+              // textContent, not innerText: innerText is empty for cells laid out off screen
+              const t = (o.textContent || '').trim();
+              if (o.querySelector('.jupyter-widgets-error-widget'))   // ipywidgets 8's failed view
+                out.push('Error displaying widget: ' + t.slice(0, 2000));
+              else if (o.dataset.mimeType === 'application/vnd.jupyter.error' || /Traceback|Error displaying widget/.test(t))
                 out.push(t.slice(0, 2000));
             }
             return out; }""")

@@ -143,10 +143,17 @@ async function render({ model, el }) {
   const layers = new Map();
   function syncLayers() {
     const specs = model.get("layers") || [];
-    const ids = new Set(specs.map(s => s.id));
+    const byId = new Map(specs.map(s => [s.id, s]));
+    // gone, or redrawn (a new revision: a routing edit changed its tendons).
     // SceneNode.delete takes a path; Viewer.delete_path disposes the subtree
-    for (const [id] of layers) if (!ids.has(id)) { viewer.delete_path(["foamlab", id]); layers.delete(id); }
-    for (const spec of specs) if (!layers.has(spec.id)) layers.set(spec.id, buildLayer(THREE, viewer, spec));
+    for (const [id, layer] of layers)
+      if (!byId.has(id) || (byId.get(id).rev ?? 0) !== layer.rev) { viewer.delete_path(["foamlab", id]); layers.delete(id); }
+    for (const spec of specs)
+      if (!layers.has(spec.id)) {
+        const layer = buildLayer(THREE, viewer, spec);
+        layer.rev = spec.rev ?? 0;
+        layers.set(spec.id, layer);
+      }
     setOpacity(); placePicks(); viewer.set_dirty();
   }
 
@@ -362,7 +369,9 @@ async function render({ model, el }) {
     rayAt(ev);
     const w = ray.ray.intersectPlane(plane, new THREE.Vector3());
     if (!w) return;
-    const local = layers.get(drag.layer).foam.worldToLocal(w);
+    const layer = layers.get(drag.layer);
+    if (!layer) return;                 // its hand was taken off the view: nothing to drag on
+    const local = layer.foam.worldToLocal(w);
     dragMark.visible = true; dragMark.position.copy(local); viewer.set_dirty();
     if (!queued) requestAnimationFrame(flushDrag);    // at most one point per frame
     // and the surface point under the cursor, if any (to slide a point over the skin)

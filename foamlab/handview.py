@@ -122,6 +122,7 @@ class HandView(anywidget.AnyWidget):
         super().__init__(**kwargs)
         self._meshcat_js = _meshcat_bundle()
         self._seq = 0
+        self._revision = 0           # of the layers' specs: the page redraws a layer whose revision changed
         self._lock = threading.Lock()
         #: acknowledgements of drawn poses: dicts with seq, layer, t_send, t_recv,
         #: t_drawn (ms since the epoch, browser clock) and bytes
@@ -134,10 +135,15 @@ class HandView(anywidget.AnyWidget):
         self.on_msg(self._on_msg)
 
     # ------------------------------------------------------------- layers
-    def add_layer(self, layer_id: str, hand, *, color: int, tip_radius: float, positions) -> np.ndarray:
+    def add_layer(self, layer_id: str, hand, *, color: int, tip_radius: float, positions,
+                  replace: bool = False) -> np.ndarray:
         """Add a hand; returns the node indices the view draws (surface, tendon and
-        fingertip nodes), in the order :meth:`send_pose` must give them."""
-        if any(layer["id"] == layer_id for layer in self.layers):
+        fingertip nodes), in the order :meth:`send_pose` must give them. With
+        ``replace`` a hand drawn as ``layer_id`` is redrawn in one change of
+        :attr:`layers` (its revision goes up), so the page never sees the view without
+        it: a drag on it goes on through a routing edit."""
+        exists = any(layer["id"] == layer_id for layer in self.layers)
+        if exists and not replace:
             raise ValueError(f"this view already has a hand drawn as {layer_id!r}; give the scene another prefix")
         emb = tendon_points_of(hand)
         tendons = [] if emb is not None else list(hand.tendons.values())
@@ -159,7 +165,11 @@ class HandView(anywidget.AnyWidget):
                 "positions": _f32(shown), "tendon_rgb": _f32(np.full((len(hand.tendons), 3), 0.55)),
                 "color": int(color), "tip_radius": float(tip_radius)}
         with self._lock:
-            self.layers = [*self.layers, spec]
+            self._revision += 1
+            spec["rev"] = self._revision
+            kept = [layer for layer in self.layers if layer["id"] != layer_id]
+            at = next((i for i, layer in enumerate(self.layers) if layer["id"] == layer_id), len(kept))
+            self.layers = [*kept[:at], spec, *kept[at:]]
         return drawn
 
     def remove_layer(self, layer_id: str) -> None:

@@ -138,10 +138,9 @@ class HandScene:
             raise ValueError(f"set_hand takes a foamlab.Hand, got {type(hand).__name__}")
         if hand.nodes.shape != self.hand.nodes.shape:
             raise ValueError("set_hand takes a hand of the same mesh; make a new HandScene for another hand")
-        self.view.remove_layer(self.prefix)
         self.hand = hand
         self._drawn = self.view.add_layer(self.prefix, hand, color=self.color, tip_radius=self.tip_radius,
-                                          positions=self.x + self.offset)
+                                          positions=self.x + self.offset, replace=True)
         self._tendon_points = tendon_points_of(hand)
         self.tensions = np.zeros(hand.n_tendons)
 

@@ -257,3 +257,55 @@ def test_every_notebook_runs_all_promptly(lab, name):
     finally:
         page.close()
         lab.stop_kernels()
+
+
+BROKEN_WIDGET = '''import ipywidgets
+from traitlets import Unicode
+
+class NoSuchWidget(ipywidgets.DOMWidget):
+    """A widget whose JavaScript module does not exist: the page cannot display it."""
+    _model_module = Unicode("no-such-module").tag(sync=True)
+    _view_module = Unicode("no-such-module").tag(sync=True)
+    _model_name = Unicode("NoSuchModel").tag(sync=True)
+    _view_name = Unicode("NoSuchView").tag(sync=True)
+
+NoSuchWidget()'''
+
+#: how a callback's failure is often logged: its traceback printed into an Output widget
+LOGGED_TRACEBACK = '''import traceback
+import ipywidgets
+
+log = ipywidgets.Output()
+with log:
+    try:
+        1 / 0
+    except ZeroDivisionError:
+        traceback.print_exc()
+log'''
+
+
+def test_errors_finds_a_failed_widget_scrolled_far_out_of_view(lab):
+    """JupyterLab lays out only the cells near the viewport (content-visibility), so a
+    failure must be found by the outputs' text content, not by what is drawn."""
+    import nbformat
+
+    long_output = "print('\\n'.join(f'line {i}' for i in range(40)))"
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(BROKEN_WIDGET),
+                                         nbformat.v4.new_code_cell(LOGGED_TRACEBACK)]
+                                  + [nbformat.v4.new_code_cell(long_output) for _ in range(30)])
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nbformat.write(nb, lab.root / "zz_failed_widget.ipynb")
+    page = LabPage(lab, "zz_failed_widget.ipynb")
+    try:
+        page.run_all(120)
+        page.page.locator(".jp-Notebook .jp-Cell").last.scroll_into_view_if_needed()
+        time.sleep(1.0)
+        first_cell_top = page.page.evaluate(
+            "() => document.querySelector('.jp-Notebook .jp-Cell').getBoundingClientRect().top")
+        assert first_cell_top < -2000, "the failed cells are far out of view"
+        errors = page.errors()
+        assert any("Error displaying widget" in e for e in errors), errors
+        assert any("ZeroDivisionError" in e for e in errors), errors
+    finally:
+        page.close()
+        lab.stop_kernels()

@@ -114,6 +114,25 @@ def test_side_by_side_scenes_share_one_page(four_finger, flexed):
     assert [m["name"] for m in left.view.markers] == ["b/target"]
 
 
+def test_a_routing_edit_redraws_the_hand_in_one_change_so_a_drag_goes_on(four_finger):
+    """The page must never see the view without the hand being redrawn: a drag that
+    started on it would lose its surface (seen as a page error under load)."""
+    left = HandScene(four_finger, prefix="a")
+    right = HandScene(four_finger, view=left.view, prefix="b")
+    changes = []
+    left.view.observe(lambda change: changes.append([layer["id"] for layer in change["new"]]), names="layers")
+    rev_before = [layer["rev"] for layer in left.view.layers]
+    edited = foamlab.hands.four_finger()
+    edited.tendons = {**edited.tendons, "finger1_flexor": edited.tendons["finger1_flexor"][::2]}
+    left.set_hand(edited)
+    assert changes == [["a", "b"]], "one change, the order kept, never a view without the hand"
+    revs = [layer["rev"] for layer in left.view.layers]
+    assert revs[0] > max(rev_before) and revs[1] == rev_before[1], "the page redraws the edited hand only"
+    assert left.view.layers[0]["tendon_offsets"] != right.view.layers[1]["tendon_offsets"]
+    with pytest.raises(ValueError, match="already has a hand drawn as 'a'"):
+        HandScene(four_finger, view=left.view, prefix="a")
+
+
 def test_a_drag_of_requests_is_coalesced(four_finger):
     seen = []
     live = LiveSolver(foamlab.Simulator(four_finger), on_status=seen.append)
