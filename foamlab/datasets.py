@@ -533,7 +533,11 @@ def _run(todo, chunks, A, hand_spec, options, warm_radius, n_workers, scheduler)
                                   key=f"foamlab-chunk-{k}-{id(A)}", pure=False,
                                   workers=worker, allow_other_workers=worker is not None)] = k
         for fut in as_completed(futures):
-            yield futures[fut], fut.result()
+            k, result = futures.pop(fut), fut.result()
+            # forget it on the cluster: held there, a worker lost later (killed, or
+            # stalled past its heartbeat) would make the scheduler compute it again
+            fut.release()
+            yield k, result
     finally:
         for obj in own:
             obj.close()

@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -95,6 +96,32 @@ def test_dask_workers_give_the_same_poses(tmp_path, monkeypatch):
     parallel = generate("four_finger", 4, seed=5, high=0.3, chunk_size=2, n_workers=2, progress=False)
     np.testing.assert_allclose(parallel.fingertips, serial.fingertips, atol=1e-7)  # solver tolerance
     assert parallel.metadata["workers"] == 2
+
+
+def test_a_saved_chunk_is_forgotten_by_the_cluster(monkeypatch):
+    """Held on the cluster, the results of chunks already saved were computed again
+    when a worker was restarted (seen on the 100,000-pose run: 32 chunks redone)."""
+    from distributed import Client, LocalCluster
+
+    monkeypatch.setattr(datasets, "SMALL_JOB", 0)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        def chunk_tasks():
+            return sorted(key for key in client.run_on_scheduler(lambda dask_scheduler: list(dask_scheduler.tasks))
+                          if str(key).startswith("foamlab-chunk-"))
+
+        still_held = []
+
+        def on_chunk(k, done, total):
+            if done == total:
+                deadline = time.monotonic() + 5
+                while len(chunk_tasks()) > 1 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                still_held.extend(chunk_tasks())
+
+        generate("four_finger", 6, seed=5, high=0.3, chunk_size=2, scheduler=client, progress=False,
+                 on_chunk=on_chunk)
+    assert len(still_held) <= 1, f"the cluster still holds saved chunks: {still_held}"
 
 
 def test_command_line(tmp_path):
