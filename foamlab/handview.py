@@ -142,8 +142,7 @@ class HandView(anywidget.AnyWidget):
         ``replace`` a hand drawn as ``layer_id`` is redrawn in one change of
         :attr:`layers` (its revision goes up), so the page never sees the view without
         it: a drag on it goes on through a routing edit."""
-        exists = any(layer["id"] == layer_id for layer in self.layers)
-        if exists and not replace:
+        if layer_id in self._layer_ids() and not replace:
             raise ValueError(f"this view already has a hand drawn as {layer_id!r}; give the scene another prefix")
         emb = tendon_points_of(hand)
         tendons = [] if emb is not None else list(hand.tendons.values())
@@ -167,10 +166,16 @@ class HandView(anywidget.AnyWidget):
         with self._lock:
             self._revision += 1
             spec["rev"] = self._revision
-            kept = [layer for layer in self.layers if layer["id"] != layer_id]
-            at = next((i for i, layer in enumerate(self.layers) if layer["id"] == layer_id), len(kept))
-            self.layers = [*kept[:at], spec, *kept[at:]]
+            layers, ids = list(self.layers), self._layer_ids()
+            if layer_id in ids:
+                layers[ids.index(layer_id)] = spec
+            else:
+                layers.append(spec)
+            self.layers = layers
         return drawn
+
+    def _layer_ids(self) -> list:
+        return [layer["id"] for layer in self.layers]
 
     def remove_layer(self, layer_id: str) -> None:
         """Take a hand off the view (a no-op if it is not there)."""
