@@ -21,6 +21,14 @@ def test_sampling_is_seeded_and_in_range():
     assert per_tendon[:, 0].max() <= 0.2 and np.all(per_tendon[:, 2] == 0.5)
 
 
+def test_samples_of_one_seed_nest_so_a_big_dataset_holds_the_small_ones():
+    # the learning curves score size N on the first N poses of one big dataset: that is
+    # the N-pose dataset of the same seed only if the samples nest
+    big = sample_activations(1000, 17, low=0.1, high=0.9, seed=0)
+    for n in (1, 10, 100):
+        np.testing.assert_array_equal(big[:n], sample_activations(n, 17, low=0.1, high=0.9, seed=0))
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(n=0), "positive integer"), (dict(low=-0.1), "0 <= low"), (dict(high=1.5), "high <= 1"),
     (dict(low=0.6, high=0.5), "low <= high"), (dict(high=float("nan")), "finite"),
