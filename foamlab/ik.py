@@ -40,6 +40,10 @@ METHODS = {
     "ddpg_her": (lambda sim, seed, size: L.DDPGHER(sim.copy(), total_timesteps=size, seed=seed), True),
     "local_linear": (lambda sim, seed, size: L.LocalLinear(), False),
     "refined": (lambda sim, seed, size: L.SimulationRefined(sim, base=L.LocalLinear()), False),
+    # the same, with 400 training poses solved into its warm-start reservoir at fit
+    # (about 3 minutes on the anthropomorphic hand): faster queries from the first one
+    "refined_seeded": (lambda sim, seed, size: L.SimulationRefined(sim, base=L.LocalLinear(), seed_poses=400),
+                       False),
 }
 #: the four methods of the paper's Fig. 9; the others go beyond it
 PAPER_METHODS = ("nn", "ridge", "mlp", "ddpg_her")

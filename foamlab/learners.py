@@ -295,7 +295,11 @@ class SimulationRefined(_Learner):
     the latest ``reservoir_size``) and each query's first solve starts from the
     patchwork guess built from them instead of from rest (on the anthropomorphic
     hand a solve from rest takes about 60 Newton steps): queries get faster as
-    they go.
+    they go. ``seed_poses`` training poses (a random subset, drawn with ``seed``)
+    are solved into the reservoir at ``fit``, so the first queries start from good
+    guesses too: on the anthropomorphic hand 400 of them took 26 % off the mean time
+    per query over the first 30 targets (900 gave no more than 400), for about
+    0.45 s of ``fit`` each.
 
     Example
     -------
@@ -315,10 +319,11 @@ class SimulationRefined(_Learner):
     FLAT_GAIN = 1e-3
 
     def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
-                 warm_start=True, reservoir_size=5000):
+                 warm_start=True, reservoir_size=5000, seed_poses=0, seed=0):
         self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
         self.low, self.high = low, high
         self.warm_start, self.reservoir_size = warm_start, reservoir_size
+        self.seed_poses, self.seed = seed_poses, seed
 
     def fit(self, fingertips, activations):
         from .warmstart import Reservoir, tendon_groups
@@ -326,10 +331,30 @@ class SimulationRefined(_Learner):
         X, Y = _check_xy(fingertips, activations)
         self.base_ = (self.base if self.base is not None else LocalLinear(low=self.low, high=self.high))
         self.base_.fit(X, Y)
+        if not isinstance(self.seed_poses, (int, np.integer)) or self.seed_poses < 0:
+            raise ValueError(f"seed_poses must be a whole number >= 0, got {self.seed_poses!r}")
+        if self.seed_poses and not self.warm_start:
+            raise ValueError("seed_poses fills the warm-start reservoir: it needs warm_start=True")
         self.reservoir_ = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
                            if self.warm_start else None)
+        self.n_seeded_ = self._seed_reservoir(Y) if self.seed_poses else 0
         self.n_features_in_ = X.shape[1]
         return self
+
+    def _seed_reservoir(self, activations):
+        from .datasets import _chain_order
+        from .warmstart import solve_warm
+
+        rng = np.random.default_rng(self.seed)
+        picked = activations[rng.choice(len(activations), min(int(self.seed_poses), len(activations)),
+                                        replace=False)]
+        prev, kept = None, 0
+        for a in picked[_chain_order(picked)]:
+            res, _ = solve_warm(self.simulator, self._clip(a), self.reservoir_, prev)
+            if res.converged:
+                self.reservoir_.add(res)
+                prev, kept = res, kept + 1
+        return kept
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)

@@ -51,6 +51,16 @@ def test_learning_curve_rows_and_bad_sizes(sets):
         ik.learning_curve(train, test.fingertips, sim, ["magic"], progress=None)
 
 
+def test_seeded_refinement_is_a_method_of_its_own(sets):
+    hand, train, test = sets
+    sim = foamlab.Simulator(hand)
+    rows = ik.learning_curve(train, test.fingertips[:3], sim, ["refined_seeded"], sizes=(40,),
+                             seeds=(0,), progress=None)
+    assert [r["method"] for r in rows] == ["refined_seeded"] and rows[0]["mean_mm"] < 0.1
+    model, _ = ik._fit("refined_seeded", 40, 0, train, sim)
+    assert model.n_seeded_ == 40                   # all 40 training poses: fewer than it asks for
+
+
 def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
     """DDPG + HER's budgets are checkpoints of one run per seed, scored as they come;
     a rerun keeps the rows it has and trains only for the missing ones."""

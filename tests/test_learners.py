@@ -92,6 +92,28 @@ def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_d
     assert len(from_rest) == 2 and cold.reservoir_ is None
 
 
+def test_seed_poses_solve_training_poses_into_the_reservoir_at_fit(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    seeded = learners.SimulationRefined(sim, seed_poses=12, seed=3).fit(train.fingertips, train.activations)
+    assert seeded.n_seeded_ == 12 and seeded.reservoir_.count == 12
+    kept = seeded.reservoir_.keys[:12]
+    picked = [np.flatnonzero(np.all(train.activations == k, axis=1)) for k in kept]
+    assert all(len(p) == 1 for p in picked) and len({int(p[0]) for p in picked}) == 12
+    again = learners.SimulationRefined(sim, seed_poses=12, seed=3).fit(train.fingertips, train.activations)
+    np.testing.assert_array_equal(np.sort(again.reservoir_.keys[:12], axis=0), np.sort(kept, axis=0))
+    other = learners.SimulationRefined(sim, seed_poses=12, seed=4).fit(train.fingertips, train.activations)
+    assert not np.array_equal(np.sort(other.reservoir_.keys[:12], axis=0), np.sort(kept, axis=0))
+    seeded.predict(test.fingertips[:2])
+    assert seeded.last_errors_.max() < 1e-4
+    assert learners.SimulationRefined(sim).fit(train.fingertips, train.activations).n_seeded_ == 0
+    for bad, word in [(-1, "whole number"), (2.5, "whole number")]:
+        with pytest.raises(ValueError, match=word):
+            learners.SimulationRefined(sim, seed_poses=bad).fit(train.fingertips, train.activations)
+    with pytest.raises(ValueError, match="warm_start=True"):
+        learners.SimulationRefined(sim, seed_poses=5, warm_start=False).fit(train.fingertips, train.activations)
+
+
 def test_refinement_stops_when_it_stalls(finger_data):
     hand, train, test = finger_data
     sim = foamlab.Simulator(hand)
