@@ -335,11 +335,12 @@ class SimulationRefined(_Learner):
             raise ValueError(f"seed_poses must be a whole number >= 0, got {self.seed_poses!r}")
         if self.seed_poses and not self.warm_start:
             raise ValueError("seed_poses fills the warm-start reservoir: it needs warm_start=True")
-        if self.warm_start and self.seed_poses > self.reservoir_size:
-            raise ValueError(f"seed_poses ({self.seed_poses}) exceeds reservoir_size ({self.reservoir_size}): "
-                             f"the reservoir would drop the first seeds; raise reservoir_size")
         self.reservoir_ = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
                            if self.warm_start else None)
+        if self.seed_poses and self.seed_poses > self.reservoir_.size:
+            raise ValueError(f"seed_poses ({self.seed_poses}) exceeds the {self.reservoir_.size} poses the "
+                             f"reservoir keeps (reservoir_size, capped at {Reservoir.MAX_BYTES // 2**20} MiB): "
+                             f"it would drop the first seeds")
         self.n_seeded_ = self._seed_reservoir(Y) if self.seed_poses else 0
         self.n_features_in_ = X.shape[1]
         return self

@@ -110,7 +110,7 @@ def test_seed_poses_solve_training_poses_into_the_reservoir_at_fit(finger_data):
     for bad, word in [(-1, "whole number"), (2.5, "whole number")]:
         with pytest.raises(ValueError, match=word):
             learners.SimulationRefined(sim, seed_poses=bad).fit(train.fingertips, train.activations)
-    with pytest.raises(ValueError, match="exceeds reservoir_size"):
+    with pytest.raises(ValueError, match="exceeds the 20 poses"):
         learners.SimulationRefined(sim, seed_poses=50, reservoir_size=20).fit(train.fingertips, train.activations)
     with pytest.raises(ValueError, match="warm_start=True"):
         learners.SimulationRefined(sim, seed_poses=5, warm_start=False).fit(train.fingertips, train.activations)
