@@ -175,9 +175,10 @@ def build(edge_length: float = 0.0065, max_volume: float = 4e-7, min_ratio: floa
     ``data/anthropomorphic.json``. The wrist face (z = 0) is pinned; each fingertip is
     the set of surface nodes within 4 mm of its finger's distal end
     (:func:`foamlab.hands.assemble`)."""
-    from .hands import assemble
+    from .hands import assemble, reproducible_surface
 
-    return assemble("anthropomorphic", surface(edge_length), _frames(), _route,
+    shape = reproducible_surface("anthropomorphic", surface(edge_length))   # the shipped bits, if the same
+    return assemble("anthropomorphic", shape, _frames(), _route,
                     max_volume=max_volume, min_ratio=min_ratio, built_by="foamlab.anthropomorphic.build",
                     description="Five-finger anthropomorphic foam hand with an opposable thumb "
                                 "(procedural stand-in for the scanned hand of Schlagenhauf et al. "

@@ -1,5 +1,7 @@
 """Command line: rebuild the shipped hand meshes (each a hand file in data/, and for the
-procedural hands also their surface as STL).
+procedural hands also their surface, as STL and as the exact float64 ``NAME_surface.npz``).
+A hand file that already holds the same hand to float rounding is kept as it is, so
+the datasets keyed by its digest stay valid on a machine that rounds differently.
 
     python -m foamlab.build_hands                          # the four-finger hand
     python -m foamlab.build_hands --hand anthropomorphic   # gripper, three_finger, or all
@@ -10,7 +12,10 @@ import argparse
 import importlib
 from pathlib import Path
 
-from .hands import DATA_DIR, build_four_finger
+import numpy as np
+
+from .hand import Hand
+from .hands import DATA_DIR, build_four_finger, reproducible_surface
 
 HANDS = ("four_finger", "anthropomorphic", "gripper", "three_finger")
 
@@ -26,15 +31,30 @@ def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False)
             raise ValueError("--open-slivers applies to the four-finger hand only")
         module = importlib.import_module(f"foamlab.{name}")
         hand = module.build(**options)
-        stl = out.with_suffix(".stl")
-        module.surface(hand.metadata["edge_length"]).export(stl)
-        print(f"surface -> {stl}")
+    if out.exists() and _same_to_rounding(hand, out):
+        print(f"{hand}: the same as {out} to float rounding; kept that file (its digest "
+              f"{Hand.load(out).digest()[:12]} keys the datasets and results made with it)")
+        return out
+    if name != "four_finger":
+        surface = reproducible_surface(name, module.surface(hand.metadata["edge_length"]))
+        stl, exact = out.with_suffix(".stl"), out.with_name(out.stem + "_surface.npz")
+        surface.export(stl)
+        np.savez_compressed(exact, vertices=surface.vertices, faces=surface.faces.astype(np.int32))
+        print(f"surface -> {stl} (float32), {exact} (the exact one it was meshed from)")
     path = hand.save(out)
     print(f"{hand} -> {path}")
     print(hand.metadata["mesh_quality"])
     for tendon, nodes in hand.tendons.items():
         print(f"  {tendon}: {len(nodes)} nodes")
     return path
+
+
+def _same_to_rounding(hand, path) -> bool:
+    """Whether the hand file at ``path`` holds ``hand`` up to float rounding (1e-12)."""
+    try:
+        return not hand.differences(Hand.load(path), atol=1e-12)
+    except (OSError, ValueError):
+        return False                     # unreadable: written anew
 
 
 def main(argv=None):

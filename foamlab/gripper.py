@@ -72,9 +72,10 @@ def _route(routing):
 def build(edge_length: float = 0.005, max_volume: float = 3e-7):
     """Mesh and route the gripper (see the module's text); with the defaults this
     rebuilds the shipped ``data/gripper.json``."""
-    from .hands import assemble
+    from .hands import assemble, reproducible_surface
 
-    return assemble("gripper", surface(edge_length), _frames(), _route, max_volume=max_volume,
+    shape = reproducible_surface("gripper", surface(edge_length))   # the shipped bits, if the same
+    return assemble("gripper", shape, _frames(), _route, max_volume=max_volume,
                     built_by="foamlab.gripper.build", edge_length=edge_length,
                     description="Two-finger soft foam gripper (procedural; Schlagenhauf et al. 2018, "
                                 "Sec. II: planar grippers)")

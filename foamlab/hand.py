@@ -368,8 +368,13 @@ class Hand:
             h.update(b"routing" + self.routing.digest_text().encode())
         return h.hexdigest()
 
-    def differences(self, other: "Hand") -> list[str]:
+    def differences(self, other: "Hand", atol: float = 0.0) -> list[str]:
         """Which parts of the simulated content differ from another hand's.
+
+        ``atol`` lets the rest nodes (m) and the routing's numbers (via points' barycentric
+        coordinates, depths) differ by that much: float rounding differs between CPUs,
+        so a hand rebuilt on another machine matches to about 1e-15, not bit for bit.
+        Everything discrete (tets, pins, tendon node lists, fingertips, faces) must agree.
 
         Example
         -------
@@ -377,11 +382,18 @@ class Hand:
         >>> hand = foamlab.hands.four_finger()
         >>> hand.differences(hand.with_max_contraction(0.4))
         ['max_contraction']
+        >>> nudged = Hand.from_arrays(hand.nodes + 1e-15, hand.tets, pins=hand.pins,
+        ...                           tendons=hand.tendons, fingertips=hand.fingertips)
+        >>> hand.differences(nudged), hand.differences(nudged, atol=1e-12)
+        (['mesh'], [])
         """
+        if not atol >= 0.0:
+            raise ValueError(f"atol must be a tolerance >= 0, got {atol!r}")
         same = lambda a, b: np.array_equal(np.asarray(a), np.asarray(b))     # False for other shapes too
         same_sets = lambda x, y: list(x) == list(y) and all(same(v, y[k]) for k, v in x.items())
         parts = []
-        if not (same(self.nodes, other.nodes) and same(self.tets, other.tets)):
+        close = lambda a, b: a.shape == b.shape and np.allclose(a, b, rtol=0.0, atol=atol)
+        if not (close(self.nodes, other.nodes) and same(self.tets, other.tets)):
             parts.append("mesh")
         if not same(self.pins, other.pins):
             parts.append("pins")
@@ -392,9 +404,9 @@ class Hand:
         if (self.max_tension is None) != (other.max_tension is None) or (
                 self.max_tension is not None and not same(self.max_tension, other.max_tension)):
             parts.append("max_tension")
-        mine = None if self.routing is None else self.routing.digest_text()
-        theirs = None if getattr(other, "routing", None) is None else other.routing.digest_text()
-        if mine != theirs:
+        mine = None if self.routing is None else self.routing.to_dict()
+        theirs = None if getattr(other, "routing", None) is None else other.routing.to_dict()
+        if not _same_numbers(mine, theirs, atol):
             parts.append("routing")
         if not same_sets(self.fingertips, other.fingertips):
             parts.append("fingertips")
@@ -595,3 +607,15 @@ def _signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     X = nodes[tets]
     e = X[:, 1:] - X[:, :1]
     return np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0
+
+
+def _same_numbers(a, b, atol) -> bool:
+    """Equal nested data (dicts, lists, strings, ints), floats within ``atol``."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_numbers(a[k], b[k], atol) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_numbers(x, y, atol) for x, y in zip(a, b))
+    if isinstance(a, float) or isinstance(b, float):
+        return (isinstance(a, (int, float)) and isinstance(b, (int, float))
+                and not isinstance(a, bool) and not isinstance(b, bool) and abs(a - b) <= atol)
+    return type(a) is type(b) and a == b

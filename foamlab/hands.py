@@ -22,7 +22,7 @@ from .hand import Hand, boundary_faces
 from .meshing import tetrahedralize
 
 __all__ = ["four_finger", "anthropomorphic", "gripper", "three_finger", "from_surface", "assemble", "build_four_finger", "four_finger_surface", "route_tendon", "available", "get",
-           "DATA_DIR"]
+           "shipped_surface", "reproducible_surface", "DATA_DIR"]
 
 DATA_DIR = Path(__file__).resolve().parent.parent / "data"
 
@@ -233,6 +233,59 @@ def _shipped(name):
         raise FileNotFoundError(f"{path} is missing; rebuild it with "
                                 f"`python -m foamlab.build_hands --hand {name}`")
     return Hand.load(path)
+
+
+#: How far (m) a rebuilt surface's vertices may lie from a shipped surface's and still be the
+#: same surface: float rounding (up to 1.2e-16 m measured between two CPUs), not geometry.
+SURFACE_ROUNDING = 1e-12
+
+
+def shipped_surface(name: str) -> trimesh.Trimesh | None:
+    """The exact (float64) surface the shipped procedural hand ``name`` was meshed from
+    (``data/NAME_surface.npz``), or None where there is none (the four-finger hand, your
+    own hands). The ``.stl`` next to it is the same surface in float32, for viewers.
+
+    Example
+    -------
+    >>> shipped_surface("gripper").is_watertight, shipped_surface("four_finger")
+    (True, None)
+    """
+    path = DATA_DIR / f"{name}_surface.npz"
+    if not path.exists():
+        return None
+    with np.load(path) as arrays:
+        return trimesh.Trimesh(arrays["vertices"], arrays["faces"], process=False)
+
+
+def reproducible_surface(name: str, surface: trimesh.Trimesh,
+                         atol: float = SURFACE_ROUNDING) -> trimesh.Trimesh:
+    """``surface``, or the shipped hand ``name``'s own surface where the two are the same
+    surface to float rounding (the same triangles, every vertex within ``atol`` m).
+
+    Why: numpy's transcendental functions and OpenBLAS's kernels round differently on
+    different CPUs (with AVX-512 or without), so the last bits of a relaxed SDF surface
+    depend on the machine, and TetGen turns such last-bit differences into another mesh
+    (measured: the gripper's surface, within 1.6e-17 m of the shipped one, meshed into
+    1,629 nodes instead of 1,620). Meshing the shipped coordinates keeps a rebuild the
+    shipped mesh on any machine; a surface that really changed (another SDF or edge
+    length) is returned as it is.
+
+    Example
+    -------
+    >>> from foamlab import gripper
+    >>> s = gripper.surface()
+    >>> float(np.abs(reproducible_surface("gripper", s).vertices - s.vertices).max()) < 1e-12
+    True
+    >>> coarse = gripper.surface(0.006)
+    >>> reproducible_surface("gripper", coarse) is coarse      # another surface: meshed as it is
+    True
+    """
+    shipped = shipped_surface(name)
+    if (shipped is None or shipped.vertices.shape != surface.vertices.shape
+            or not np.array_equal(shipped.faces, surface.faces)
+            or not np.allclose(shipped.vertices, surface.vertices, rtol=0.0, atol=atol)):
+        return surface
+    return shipped
 
 
 def from_surface(surface, **options) -> Hand:

@@ -83,8 +83,9 @@ def _route(routing):
 def build(edge_length: float = 0.0055, max_volume: float = 3e-7):
     """Mesh and route the three-finger hand (see the module's text); with the defaults
     this rebuilds the shipped ``data/three_finger.json``."""
-    from .hands import assemble
+    from .hands import assemble, reproducible_surface
 
-    return assemble("three_finger", surface(edge_length), _frames(), _route, max_volume=max_volume,
+    shape = reproducible_surface("three_finger", surface(edge_length))   # the shipped bits, if the same
+    return assemble("three_finger", shape, _frames(), _route, max_volume=max_volume,
                     built_by="foamlab.three_finger.build", edge_length=edge_length,
                     description="Three-finger foam hand (procedural; Schlagenhauf et al. 2018, Sec. II)")

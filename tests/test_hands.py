@@ -67,8 +67,10 @@ def test_anthropomorphic_hand_is_shipped_as_the_issue_asks(anthro):
     assert surface.is_watertight and abs(surface.volume - anthro.volume) < 0.03 * anthro.volume
 
 
-def test_the_shipped_anthropomorphic_hand_rebuilds_exactly(anthro):
-    assert anthropomorphic.build().digest() == anthro.digest()
+def test_the_shipped_anthropomorphic_hand_rebuilds_to_float_rounding(anthro):
+    """Same tets, pins, tendon nodes, fingertips, via faces; numbers within 1e-12 (bit for
+    bit on the machine that built it; other CPUs round a few last bits differently)."""
+    assert anthropomorphic.build().differences(anthro, atol=1e-12) == []
 
 
 def test_each_finger_tendon_moves_its_own_finger(anthro, anthro_sim):
@@ -245,19 +247,53 @@ def test_from_surface_refuses_what_it_cannot_repair(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["gripper", "three_finger"])
-def test_shipped_procedural_hands_rebuild_exactly(name):
+def test_shipped_procedural_hands_rebuild_to_float_rounding(name):
     import importlib
 
     module = importlib.import_module(f"foamlab.{name}")
-    assert module.build().digest() == hands.get(name).digest()
+    assert module.build().differences(hands.get(name), atol=1e-12) == []
 
 
-def test_build_hands_cli_writes_hand_and_surface(tmp_path):
+@pytest.mark.parametrize("name", ["gripper", "three_finger", "anthropomorphic"])
+def test_the_sdf_surfaces_are_the_shipped_surfaces(name):
+    """The SDF and its relaxation still make the surface the shipped hand was meshed from:
+    the same triangles, every vertex within 1e-14 m (float rounding is about 1e-17)."""
+    import importlib
+
+    made = importlib.import_module(f"foamlab.{name}").surface(hands.get(name).metadata["edge_length"])
+    shipped = hands.shipped_surface(name)
+    assert np.array_equal(made.faces, shipped.faces)
+    assert np.abs(made.vertices - shipped.vertices).max() < 1e-14
+    skin = np.unique(hands.get(name).faces)             # TetGen kept them: the skin's own nodes
+    assert len(skin) >= len(shipped.vertices)
+
+
+def test_a_surface_is_replaced_by_the_shipped_one_only_when_it_is_the_same():
+    shipped = hands.shipped_surface("gripper")
+    rounded = trimesh.Trimesh(shipped.vertices * (1 + 1e-15), shipped.faces, process=False)
+    assert np.array_equal(hands.reproducible_surface("gripper", rounded).vertices, shipped.vertices)
+    moved = shipped.vertices.copy()
+    moved[7] += 1e-6
+    changed = trimesh.Trimesh(moved, shipped.faces, process=False)
+    assert hands.reproducible_surface("gripper", changed) is changed
+    other = trimesh.creation.icosphere()
+    assert hands.reproducible_surface("gripper", other) is other
+    assert hands.reproducible_surface("my_hand", rounded) is rounded     # nothing shipped by that name
+
+
+def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys):
     from foamlab import build_hands
 
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
-    assert foamlab.Hand.load(tmp_path / "g.json").digest() == hands.gripper().digest()
+    assert foamlab.Hand.load(tmp_path / "g.json").differences(hands.gripper(), atol=1e-12) == []
     assert trimesh.load(tmp_path / "g.stl").is_watertight
+    with np.load(tmp_path / "g_surface.npz") as exact:
+        assert np.array_equal(exact["vertices"], hands.shipped_surface("gripper").vertices)
+    written = (tmp_path / "g.json").read_bytes()
+    (tmp_path / "g.json").write_bytes(written.replace(b'"name": "gripper"', b'"name": "kept"'))
+    build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
+    assert "kept that file" in capsys.readouterr().out
+    assert foamlab.Hand.load(tmp_path / "g.json").metadata["name"] == "kept"     # not rewritten
     with pytest.raises(SystemExit):
         build_hands.main(["--hand", "all", "--out", str(tmp_path / "x.json")])
 
