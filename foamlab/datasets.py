@@ -44,7 +44,7 @@ import numpy as np
 from . import __version__
 from .hand import Hand
 from .material import Material
-from .warmstart import Reservoir, solve_warm, tendon_groups
+from .warmstart import Reservoir, solve_chain, tendon_groups
 
 __all__ = ["Dataset", "sample_activations", "locality_chunks", "tendon_groups", "generate", "solve_poses",
            "main"]
@@ -245,21 +245,6 @@ def _simulator(hand_spec, options):
     return _SIMULATORS[key]
 
 
-def _chain_order(activations):
-    """Greedy nearest-neighbour order through the samples, so that each solve can
-    warm-start from a nearby equilibrium."""
-    n = len(activations)
-    order, left = [0], np.ones(n, bool)
-    left[0] = False
-    for _ in range(n - 1):
-        d = np.linalg.norm(activations - activations[order[-1]], axis=1)
-        d[~left] = np.inf
-        nxt = int(np.argmin(d))
-        order.append(nxt)
-        left[nxt] = False
-    return np.array(order)
-
-
 def locality_chunks(activations, chunk_size):
     """Split sample indices into chunks of at most ``chunk_size`` nearby samples.
 
@@ -314,14 +299,9 @@ def solve_poses(hand_spec, options, activations, warm_radius=1.0, reservoir_size
     converged = np.zeros(n, bool)
     iterations = np.zeros(n, np.int32)
     residual = np.zeros(n)
-    prev = None
-    for i in _chain_order(activations):
-        a = activations[i]
-        res, spent = solve_warm(sim, a, reservoir, prev, warm_radius)
+    for i, res, spent in solve_chain(sim, activations, reservoir, warm_radius):
         tips[i], converged[i] = res.fingertips.ravel(), res.converged
         iterations[i], residual[i] = spent + res.iterations, res.residual
-        reservoir.add(res)
-        prev = res
     return {"fingertips": tips, "converged": converged, "iterations": iterations, "residual": residual}
 
 

@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from . import learners as L
-from .datasets import Dataset, _chain_order
+from .datasets import Dataset
+from .warmstart import chain_order as _chain_order
 
 __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand",
            "merge", "summary_table", "format_summary", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]

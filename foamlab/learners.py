@@ -329,36 +329,31 @@ class SimulationRefined(_Learner):
         from .warmstart import Reservoir, tendon_groups
 
         X, Y = _check_xy(fingertips, activations)
-        self.base_ = (self.base if self.base is not None else LocalLinear(low=self.low, high=self.high))
-        self.base_.fit(X, Y)
         if not isinstance(self.seed_poses, (int, np.integer)) or self.seed_poses < 0:
             raise ValueError(f"seed_poses must be a whole number >= 0, got {self.seed_poses!r}")
         if self.seed_poses and not self.warm_start:
             raise ValueError("seed_poses fills the warm-start reservoir: it needs warm_start=True")
-        self.reservoir_ = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
-                           if self.warm_start else None)
-        if self.seed_poses and self.seed_poses > self.reservoir_.size:
-            raise ValueError(f"seed_poses ({self.seed_poses}) exceeds the {self.reservoir_.size} poses the "
+        reservoir = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
+                     if self.warm_start else None)
+        if self.seed_poses and self.seed_poses > reservoir.size:
+            raise ValueError(f"seed_poses ({self.seed_poses}) exceeds the {reservoir.size} poses the "
                              f"reservoir keeps (reservoir_size, capped at {Reservoir.MAX_BYTES // 2**20} MiB): "
                              f"it would drop the first seeds")
+        self.base_ = (self.base if self.base is not None else LocalLinear(low=self.low, high=self.high))
+        self.base_.fit(X, Y)             # checked first: a wrong seed_poses costs no fitting
+        self.reservoir_ = reservoir
         self.n_seeded_ = self._seed_reservoir(Y) if self.seed_poses else 0
         self.n_features_in_ = X.shape[1]
         return self
 
     def _seed_reservoir(self, activations):
-        from .datasets import _chain_order
-        from .warmstart import solve_warm
+        from .warmstart import solve_chain
 
         rng = np.random.default_rng(self.seed)
         picked = activations[rng.choice(len(activations), min(int(self.seed_poses), len(activations)),
                                         replace=False)]
-        prev, kept = None, 0
-        for a in picked[_chain_order(picked)]:
-            res, _ = solve_warm(self.simulator, self._clip(a), self.reservoir_, prev)
-            if res.converged:
-                self.reservoir_.add(res)
-                prev, kept = res, kept + 1
-        return kept
+        solved = solve_chain(self.simulator, self._clip(picked), self.reservoir_)
+        return sum(bool(res.converged) for _i, res, _spent in solved)
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)

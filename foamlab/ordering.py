@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 
 from . import learners as L
-from .datasets import Dataset, _chain_order
+from .datasets import Dataset
+from .warmstart import chain_order as _chain_order
 
 __all__ = ["TARGET_KINDS", "DDPG_SETUPS", "target_sets", "near_data_activations", "run_supervised",
            "run_ddpg", "load_rows", "findings", "markdown_table", "main"]

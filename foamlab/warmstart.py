@@ -10,7 +10,9 @@ next one from a guess built from them:
 - :class:`Reservoir` keeps the latest equilibria and builds a *patchwork* guess: each
   part from a local linear fit (:func:`local_linear_weights`) through the equilibria
   nearest in that part's own activations;
-- :func:`solve_warm` tries the guesses, then the previous equilibrium, then rest.
+- :func:`solve_warm` tries the guesses, then the previous equilibrium, then rest;
+- :func:`solve_chain` solves many poses in a nearest-neighbour order (:func:`chain_order`),
+  each warm-started from the reservoir and the pose before it.
 
 Newton then solves to the full tolerance, so a guess changes the time, not the answer.
 Used by :mod:`foamlab.datasets` (each worker), :class:`foamlab.rl.FoamHandGoalEnv` (each
@@ -20,7 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["tendon_groups", "Reservoir", "local_linear_weights", "solve_warm"]
+__all__ = ["tendon_groups", "Reservoir", "local_linear_weights", "solve_warm", "chain_order",
+           "solve_chain"]
 
 
 def tendon_groups(sim, level=0.5, coupled=0.6):
@@ -222,3 +225,49 @@ def solve_warm(sim, a, reservoir, prev=None, warm_radius=np.inf):
         spent += res.iterations
     res = sim.solve(a)
     return res, spent
+
+
+def chain_order(activations) -> np.ndarray:
+    """Greedy nearest-neighbour order through the samples (rows), from the first, so
+    that each solve can warm-start from a nearby equilibrium.
+
+    Example
+    -------
+    >>> chain_order(np.array([[0.0], [0.9], [0.1], [0.5]])).tolist()
+    [0, 2, 3, 1]
+    """
+    activations = np.asarray(activations, float)
+    n = len(activations)
+    order, left = [0], np.ones(n, bool)
+    left[0] = False
+    for _ in range(n - 1):
+        d = np.linalg.norm(activations - activations[order[-1]], axis=1)
+        d[~left] = np.inf
+        nxt = int(np.argmin(d))
+        order.append(nxt)
+        left[nxt] = False
+    return np.array(order)
+
+
+def solve_chain(sim, activations, reservoir, warm_radius=np.inf):
+    """Solve every row of ``activations`` in :func:`chain_order`, each by
+    :func:`solve_warm` from ``reservoir`` and the pose solved just before it; each
+    converged equilibrium goes into the reservoir. Yields (row index, result,
+    iterations spent on failed tries) in solving order.
+
+    Example
+    -------
+    >>> import foamlab
+    >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+    >>> kept = Reservoir(100, *tendon_groups(sim))
+    >>> [(i, bool(res.converged)) for i, res, _ in solve_chain(sim, np.array([[0.3] * 10, [0.1] * 10]), kept)]
+    [(0, True), (1, True)]
+    >>> kept.count
+    2
+    """
+    prev = None
+    for i in chain_order(activations):
+        res, spent = solve_warm(sim, activations[i], reservoir, prev, warm_radius)
+        reservoir.add(res)
+        prev = res
+        yield int(i), res, spent

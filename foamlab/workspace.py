@@ -324,7 +324,7 @@ def sample(sim, n: int = 200, seed=0, low=0.0, high=1.0, *, progress: bool = Fal
     >>> ws.n, ws.fingertips.shape
     (8, (8, 4, 3))
     """
-    from .datasets import _chain_order
+    from .warmstart import chain_order as _chain_order
 
     if not isinstance(sim, Simulator):
         raise ValueError(f"sample needs a foamlab.Simulator, got {type(sim).__name__}")

@@ -158,7 +158,8 @@ def test_command_line_errors_are_short_and_clear(tmp_path):
 
 
 def test_locality_chunks_partition_the_samples_into_nearby_cells():
-    from foamlab.datasets import locality_chunks, _chain_order
+    from foamlab.datasets import locality_chunks
+    from foamlab.warmstart import chain_order as _chain_order
 
     A = sample_activations(4000, 10, high=0.5, seed=3)
     chunks = locality_chunks(A, 250)
