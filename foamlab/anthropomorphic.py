@@ -169,15 +169,17 @@ def _route(routing):
     return routing
 
 
-def build(edge_length: float = 0.0065, max_volume: float = 4e-7, min_ratio: float = 1.5):
+def build(edge_length: float = 0.0065, max_volume: float = 4e-7, min_ratio: float = 1.5, shape=None):
     """Surface, TetGen mesh, pins, fingertips and routing of the anthropomorphic hand
     (a :class:`foamlab.Hand`); with the defaults this rebuilds the shipped
     ``data/anthropomorphic.json``. The wrist face (z = 0) is pinned; each fingertip is
     the set of surface nodes within 4 mm of its finger's distal end
-    (:func:`foamlab.hands.assemble`)."""
+    (:func:`foamlab.hands.assemble`). ``shape``: the surface to mesh, if already made (by
+    ``surface(edge_length)``, through :func:`foamlab.hands.reproducible_surface`)."""
     from .hands import assemble, reproducible_surface
 
-    shape = reproducible_surface("anthropomorphic", surface(edge_length))   # the shipped bits, if the same
+    if shape is None:
+        shape = reproducible_surface("anthropomorphic", surface(edge_length))   # the shipped bits, if the same
     return assemble("anthropomorphic", shape, _frames(), _route,
                     max_volume=max_volume, min_ratio=min_ratio, built_by="foamlab.anthropomorphic.build",
                     description="Five-finger anthropomorphic foam hand with an opposable thumb "

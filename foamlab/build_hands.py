@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 from pathlib import Path
 
 import numpy as np
@@ -30,13 +31,15 @@ def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False)
         if open_slivers:
             raise ValueError("--open-slivers applies to the four-finger hand only")
         module = importlib.import_module(f"foamlab.{name}")
-        hand = module.build(**options)
-    if out.exists() and _same_to_rounding(hand, out):
+        edge = options.get("edge_length", inspect.signature(module.build).parameters["edge_length"].default)
+        surface = reproducible_surface(name, module.surface(edge))
+        hand = module.build(**options, shape=surface)
+    kept = _kept_hand(hand, out)
+    if kept is not None:
         print(f"{hand}: the same as {out} to float rounding; kept that file (its digest "
-              f"{Hand.load(out).digest()[:12]} keys the datasets and results made with it)")
+              f"{kept.digest()[:12]} keys the datasets and results made with it)")
         return out
     if name != "four_finger":
-        surface = reproducible_surface(name, module.surface(hand.metadata["edge_length"]))
         stl, exact = out.with_suffix(".stl"), out.with_name(out.stem + "_surface.npz")
         surface.export(stl)
         np.savez_compressed(exact, vertices=surface.vertices, faces=surface.faces.astype(np.int32))
@@ -49,12 +52,14 @@ def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False)
     return path
 
 
-def _same_to_rounding(hand, path) -> bool:
-    """Whether the hand file at ``path`` holds ``hand`` up to float rounding (1e-12)."""
+def _kept_hand(hand, path):
+    """The hand in the file at ``path`` where it is ``hand`` up to float rounding (1e-12),
+    else None (also where the file is missing or unreadable: it is written anew)."""
     try:
-        return not hand.differences(Hand.load(path), atol=1e-12)
+        shipped = Hand.load(path)
     except (OSError, ValueError):
-        return False                     # unreadable: written anew
+        return None
+    return shipped if not hand.differences(shipped, atol=1e-12) else None
 
 
 def main(argv=None):

@@ -80,12 +80,15 @@ def _route(routing):
     return routing
 
 
-def build(edge_length: float = 0.0055, max_volume: float = 3e-7):
+def build(edge_length: float = 0.0055, max_volume: float = 3e-7, shape=None):
     """Mesh and route the three-finger hand (see the module's text); with the defaults
-    this rebuilds the shipped ``data/three_finger.json``."""
+    this rebuilds the shipped ``data/three_finger.json``. ``shape``: the surface to mesh,
+    if already made (by ``surface(edge_length)``, through
+    :func:`foamlab.hands.reproducible_surface`)."""
     from .hands import assemble, reproducible_surface
 
-    shape = reproducible_surface("three_finger", surface(edge_length))   # the shipped bits, if the same
+    if shape is None:
+        shape = reproducible_surface("three_finger", surface(edge_length))   # the shipped bits, if the same
     return assemble("three_finger", shape, _frames(), _route, max_volume=max_volume,
                     built_by="foamlab.three_finger.build", edge_length=edge_length,
                     description="Three-finger foam hand (procedural; Schlagenhauf et al. 2018, Sec. II)")
