@@ -207,10 +207,50 @@ def test_a_warm_start_from_an_older_result_uses_its_own_factorisation(four_finge
 
 
 def test_continuation_can_be_switched_off(four_finger_sim):
+    sim = four_finger_sim.copy()
+    sim.soft_start_force = None               # its softened stages would add their own iterations
     a = np.full(10, 0.4)
-    res = four_finger_sim.solve(a, max_iter=2, continuation=False)
+    res = sim.solve(a, max_iter=2, continuation=False)
     assert not res.converged and res.continuation_stages == 1 and res.iterations <= 2
-    assert four_finger_sim.solve(a, max_iter=2).continuation_stages > 1
+    assert sim.solve(a, max_iter=2).continuation_stages > 1
+
+
+def test_a_soft_start_reaches_the_same_equilibrium(four_finger_sim):
+    sim = four_finger_sim.copy()
+    a = np.full(10, 0.9)                      # from rest the tendons would pull with ~3,600 N
+    soft = sim.solve(a)
+    assert soft.converged and "soft start (1 stage" in soft.message
+    sim.soft_start_force = None
+    plain = sim.solve(a)
+    assert plain.converged and "soft" not in plain.message
+    np.testing.assert_allclose(soft.fingertips, plain.fingertips, atol=1e-6)
+    assert four_finger_sim.copy().soft_start_force == four_finger_sim.soft_start_force
+
+
+def test_a_warm_start_from_an_equilibrium_is_never_softened(four_finger_sim):
+    sim = four_finger_sim.copy()
+    start = sim.solve(np.full(10, 0.1))
+    far = sim.solve(np.full(10, 0.9), x0=start)          # a big step, but from an equilibrium
+    assert far.converged and "soft" not in far.message
+    small = sim.solve(np.full(10, 0.12))                  # from rest, tendons pull with under 1,000 N
+    assert small.converged and "soft" not in small.message
+
+
+def test_the_soft_start_saves_most_factorisations_of_a_cold_anthropomorphic_solve():
+    from foamlab.datasets import Dataset
+
+    test = Dataset.load(foamlab.hands.DATA_DIR / "anthropomorphic_test_1k.npz")
+    sim = foamlab.Simulator(test.hand)
+    used = {}
+    for force in (foamlab.simulator.SOFT_START_FORCE, None):
+        sim.soft_start_force = force
+        solved = [sim.solve(a) for a in test.activations[:3]]
+        assert all(res.converged for res in solved)
+        used[force] = sum(res.factorizations for res in solved), np.array([res.fingertips for res in solved])
+    (soft, tips_soft), (plain, tips_plain) = used.values()
+    np.testing.assert_allclose(tips_soft, tips_plain, atol=1e-6)
+    # measured: 48 instead of 115 on these three, 15 instead of 49 per pose over the first 12
+    assert soft < 0.6 * plain, (soft, plain)
 
 
 def test_node_jacobian_holds_the_fingertip_rows(four_finger_sim):
