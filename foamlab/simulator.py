@@ -593,7 +593,7 @@ class Simulator:
         is the full one, to force_tol). From rest, a cold anthropomorphic solve
         (contractions of up to 50 %) starts with tendons that would pull with up to
         3,500 N, and Newton then takes many short steps: softened, 12 such solves took
-        15 factorisations each instead of 49 (0.68 s instead of 2.1 s). A stage that
+        15 factorisations each instead of 49 (0.55 s instead of 1.9 s). A stage that
         fails ends the softening where it got to. Returns (x, work done: iterations,
         factorizations, stages that converged), or (x, None) where no stage is needed."""
         if self.soft_start_force is None or not self.hand.n_tendons:
