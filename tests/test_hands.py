@@ -130,10 +130,14 @@ def test_adaptive_continuation_keeps_its_progress(anthro, anthro_sim):
     continuation, and a stage that fails is retried at half the step from where the
     walk got to rather than from the start."""
     a = np.random.default_rng(0).uniform(0, 1, (10, anthro.n_tendons))[9]   # the hardest of ten
-    res = anthro_sim.solve(a)
+    plain = anthro_sim.copy()
+    plain.soft_start_force = None             # with the soft start this pose needs no continuation
+    res = plain.solve(a)
     assert res.converged and res.continuation_stages >= 2
     assert "load continuation" in res.message
-    np.testing.assert_allclose(res.fingertips, anthro_sim.solve(a).fingertips, atol=1e-5)
+    soft = anthro_sim.solve(a)
+    assert soft.converged and soft.continuation_stages == 1 and "soft start" in soft.message
+    np.testing.assert_allclose(res.fingertips, soft.fingertips, atol=1e-5)
 
 
 def test_non_manifold_surface_gets_its_own_message():
