@@ -69,6 +69,8 @@ THUMB_PAD = (-1.0, 0.25, 0.0)
 RADIAL_EXIT = {"ring": 0.005, "little": 0.009}
 #: and run a little toward the thumb's side of the palm face (a fraction of the radial direction)
 FLEXOR_TILT = {"ring": 0.8, "little": 0.8}
+#: the surface's edge length (m) of the shipped hand
+EDGE_LENGTH = 0.0065
 BOUNDS = ((-0.060, -0.030, -0.001), (0.085, 0.045, 0.175))
 
 #: maximum contraction (activation 1) of each kind of tendon: a flexor at 1 curls its
@@ -101,7 +103,7 @@ def sdf():
     return surfaces.cut_below(hand, 0.0)
 
 
-def surface(edge_length: float = 0.0065):
+def surface(edge_length: float = EDGE_LENGTH):
     """Watertight surface of the hand (trimesh, metres), edges of about ``edge_length``.
 
     Example
@@ -169,7 +171,7 @@ def _route(routing):
     return routing
 
 
-def build(edge_length: float = 0.0065, max_volume: float = 4e-7, min_ratio: float = 1.5, shape=None):
+def build(edge_length: float = EDGE_LENGTH, max_volume: float = 4e-7, min_ratio: float = 1.5, shape=None):
     """Surface, TetGen mesh, pins, fingertips and routing of the anthropomorphic hand
     (a :class:`foamlab.Hand`); with the defaults this rebuilds the shipped
     ``data/anthropomorphic.json``. The wrist face (z = 0) is pinned; each fingertip is

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import inspect
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +30,7 @@ def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False)
         if open_slivers:
             raise ValueError("--open-slivers applies to the four-finger hand only")
         module = importlib.import_module(f"foamlab.{name}")
-        edge = options.get("edge_length", inspect.signature(module.build).parameters["edge_length"].default)
-        surface = reproducible_surface(name, module.surface(edge))
+        surface = reproducible_surface(name, module.surface(options.get("edge_length", module.EDGE_LENGTH)))
         hand = module.build(**options, shape=surface)
     kept = _kept_hand(hand, out)
     if kept is not None:

@@ -23,6 +23,8 @@ FINGERS = {
     "left": ((-0.022, 0.0, 0.012), (0.0, 0.0, 1.0), (0.030, 0.024, 0.018), (0.0085, 0.0068)),
     "right": ((0.022, 0.0, 0.012), (0.0, 0.0, 1.0), (0.030, 0.024, 0.018), (0.0085, 0.0068)),
 }
+#: the surface's edge length (m) of the shipped hand
+EDGE_LENGTH = 0.005
 BOUNDS = ((-0.045, -0.025, -0.001), (0.045, 0.025, 0.095))
 MAX_CONTRACTION = {"flexor": 0.3, "extensor": 0.15}
 
@@ -39,7 +41,7 @@ def sdf():
     return surfaces.cut_below(surfaces.smooth_union(parts, 0.005), 0.0)
 
 
-def surface(edge_length: float = 0.005):
+def surface(edge_length: float = EDGE_LENGTH):
     """Watertight surface of the gripper (trimesh, metres).
 
     Example
@@ -69,7 +71,7 @@ def _route(routing):
     return routing
 
 
-def build(edge_length: float = 0.005, max_volume: float = 3e-7, shape=None):
+def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None):
     """Mesh and route the gripper (see the module's text); with the defaults this
     rebuilds the shipped ``data/gripper.json``. ``shape``: the surface to mesh, if already
     made (by ``surface(edge_length)``, through :func:`foamlab.hands.reproducible_surface`)."""

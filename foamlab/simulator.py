@@ -564,7 +564,7 @@ class Simulator:
         loads = self._loads(f)
         warm = isinstance(x0, SolveResult) and x0.converged
         x_soft, soft = (x_start, None) if warm else self._soft_start(x_start, a, loads, max_iter)
-        x, stats = self._newton(x_soft, a, loads, max_iter, allow_reuse=x0 is not None and soft is None)
+        x, stats = self._newton(x_soft, a, loads, max_iter, allow_reuse=x0 is not None)
         if soft is not None:
             stats["iterations"] += soft["iterations"]
             stats["factorizations"] += soft["factorizations"]

@@ -23,6 +23,8 @@ PALM_RADIUS, PALM_HEIGHT, PALM_ROUNDING = 0.034, 0.020, 0.007
 ANGLES = {"finger1": 0.0, "finger2": 120.0, "finger3": 240.0}
 FINGER_RING = 0.024          # the fingers' bases, from the centre (m)
 LENGTHS, RADII = (0.034, 0.024, 0.020), (0.0085, 0.0068)
+#: the surface's edge length (m) of the shipped hand
+EDGE_LENGTH = 0.0055
 BOUNDS = ((-0.05, -0.05, -0.001), (0.05, 0.05, 0.11))
 MAX_CONTRACTION = {"flexor": 0.3, "extensor": 0.15, "side": 0.15}
 
@@ -53,7 +55,7 @@ def sdf():
     return surfaces.cut_below(surfaces.smooth_union(parts, 0.005), 0.0)
 
 
-def surface(edge_length: float = 0.0055):
+def surface(edge_length: float = EDGE_LENGTH):
     """Watertight surface of the three-finger hand (trimesh, metres).
 
     Example
@@ -80,7 +82,7 @@ def _route(routing):
     return routing
 
 
-def build(edge_length: float = 0.0055, max_volume: float = 3e-7, shape=None):
+def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None):
     """Mesh and route the three-finger hand (see the module's text); with the defaults
     this rebuilds the shipped ``data/three_finger.json``. ``shape``: the surface to mesh,
     if already made (by ``surface(edge_length)``, through
