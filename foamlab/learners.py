@@ -291,15 +291,29 @@ class SimulationRefined(_Learner):
     trial lifts such tendons to where they just start to pull: the pose barely
     changes, and the next Jacobian says what pulling them would do.
 
-    With ``warm_start`` every pose solved is kept (:class:`foamlab.warmstart.Reservoir`,
-    the latest ``reservoir_size``) and each query's first solve starts from the
-    patchwork guess built from them instead of from rest (on the anthropomorphic
-    hand a solve from rest takes about 60 Newton steps): queries get faster as
-    they go. ``seed_poses`` training poses (a random subset, drawn with ``seed``)
-    are solved into the reservoir at ``fit``, so the first queries start from good
-    guesses too: on the anthropomorphic hand 400 of them took 26 % off the mean time
-    per query over the first 30 targets (900 gave no more than 400), for about
-    0.45 s of ``fit`` each.
+    Each query's first solve starts from rest, softened where its tendons would pull
+    with more than ``soft_start_force`` (N; :attr:`foamlab.Simulator.soft_start_force`,
+    for that solve only; None keeps the simulator's own). Each step's damping is
+    Marquardt's plus ``damping_floor`` times the largest column's for every tendon, so
+    that a tendon that barely moves the fingertips is not sent across its range by one
+    step.
+    Measured side by side, interleaved, on a loaded machine: on the anthropomorphic
+    hand (30 held-out targets) the cold, softened first solve with this damping took
+    21 % off the mean time per query against the earlier warm start with plain
+    Marquardt damping (1.88 s against 2.39 s; 26 factorisations against 38; errors
+    0.0021 mm mean against 0.0038, at most 0.017 mm against 0.051); on the
+    four-finger hand it cost 4 % on the mean (60 targets, 0.349 s against 0.335 s;
+    the median 4 % lower).
+
+    With ``warm_start`` (on by default only where ``seed_poses`` is given) every pose
+    solved is kept (:class:`foamlab.warmstart.Reservoir`, the latest
+    ``reservoir_size``) and each query's first solve starts from the patchwork guess
+    built from them instead. ``seed_poses`` training poses (a random subset, drawn
+    with ``seed``) are solved into the reservoir at ``fit``, so that the first
+    queries start from good guesses too. Before the soft start this was the faster
+    way (400 seeds: 26 % off against the unseeded warm start); now the cold,
+    softened first solve is faster (a guess leaves some elements crushed, and
+    Newton's first steps from it are cut to 0.1-1 % by the line search).
 
     Example
     -------
@@ -319,11 +333,13 @@ class SimulationRefined(_Learner):
     FLAT_GAIN = 1e-3
 
     def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
-                 warm_start=True, reservoir_size=5000, seed_poses=0, seed=0):
+                 warm_start=None, reservoir_size=5000, seed_poses=0, seed=0,
+                 soft_start_force=100.0, damping_floor=1e-2):
         self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
         self.low, self.high = low, high
         self.warm_start, self.reservoir_size = warm_start, reservoir_size
         self.seed_poses, self.seed = seed_poses, seed
+        self.soft_start_force, self.damping_floor = soft_start_force, damping_floor
 
     def fit(self, fingertips, activations):
         from .warmstart import Reservoir, tendon_groups
@@ -331,10 +347,14 @@ class SimulationRefined(_Learner):
         X, Y = _check_xy(fingertips, activations)
         if not isinstance(self.seed_poses, (int, np.integer)) or self.seed_poses < 0:
             raise ValueError(f"seed_poses must be a whole number >= 0, got {self.seed_poses!r}")
-        if self.seed_poses and not self.warm_start:
+        if self.seed_poses and self.warm_start is False:
             raise ValueError("seed_poses fills the warm-start reservoir: it needs warm_start=True")
-        reservoir = (Reservoir(self.reservoir_size, *tendon_groups(self.simulator))
-                     if self.warm_start else None)
+        if self.soft_start_force is not None and not self.soft_start_force > 0:
+            raise ValueError(f"soft_start_force must be a force > 0 (N) or None, got {self.soft_start_force!r}")
+        if not (np.isfinite(self.damping_floor) and self.damping_floor >= 0):
+            raise ValueError(f"damping_floor must be a number >= 0, got {self.damping_floor!r}")
+        warm = bool(self.seed_poses) if self.warm_start is None else bool(self.warm_start)
+        reservoir = Reservoir(self.reservoir_size, *tendon_groups(self.simulator)) if warm else None
         if self.seed_poses and self.seed_poses > reservoir.size:
             raise ValueError(f"seed_poses ({self.seed_poses}) exceeds the {reservoir.size} poses the "
                              f"reservoir keeps (reservoir_size, capped at {Reservoir.MAX_BYTES // 2**20} MiB): "
@@ -367,9 +387,16 @@ class SimulationRefined(_Learner):
     def _first_solve(self, a):
         from .warmstart import solve_warm
 
-        if self.reservoir_ is None:
-            return self.simulator.solve(a)
-        return solve_warm(self.simulator, a, self.reservoir_)[0]
+        if self.reservoir_ is not None:
+            return solve_warm(self.simulator, a, self.reservoir_)[0]
+        sim = self.simulator
+        kept = sim.soft_start_force
+        if self.soft_start_force is not None:
+            sim.soft_start_force = self.soft_start_force
+        try:
+            return sim.solve(a)
+        finally:
+            sim.soft_start_force = kept
 
     def _keep(self, res):
         if self.reservoir_ is not None:
@@ -385,10 +412,12 @@ class SimulationRefined(_Learner):
 
     def _step(self, J, r, a, lam):
         """The damped step that minimises |J s + r|^2 + lam |D s|^2 within the bounds,
-        D = diag(J^T J)^(1/2) (Marquardt's scaling)."""
+        D^2 = diag(J^T J) + damping_floor max(diag(J^T J)) (Marquardt's scaling, plus a
+        Levenberg part that is the same for every tendon)."""
         from scipy.optimize import lsq_linear
 
-        damping = np.sqrt(lam * np.einsum("ij,ij->j", J, J) + 1e-12)
+        scale = np.einsum("ij,ij->j", J, J)
+        damping = np.sqrt(lam * (scale + self.damping_floor * scale.max()) + 1e-12)
         M = np.vstack([J, np.diag(damping)])
         rhs = np.concatenate([-r, np.zeros(a.size)])
         lo, hi = self.low - a, self.high - a

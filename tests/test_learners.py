@@ -79,17 +79,46 @@ def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_d
         return solve(a, x0=x0, **kw)
 
     sim.solve = counting_solve
-    refined = learners.SimulationRefined(sim).fit(train.fingertips, train.activations)
+    refined = learners.SimulationRefined(sim, warm_start=True).fit(train.fingertips, train.activations)
     from_rest.clear()                                   # fit solved one pose for the tendon groups
     refined.predict(test.fingertips[:1])
     assert len(from_rest) == 1 and refined.reservoir_.count >= 2
     refined.predict(test.fingertips[1:6])
     assert len(from_rest) == 1                          # later queries start from kept poses
     assert refined.last_errors_.max() < 1e-4
-    cold = learners.SimulationRefined(sim, warm_start=False).fit(train.fingertips, train.activations)
-    from_rest.clear()
-    cold.predict(test.fingertips[1:3])
-    assert len(from_rest) == 2 and cold.reservoir_ is None
+    for cold in (learners.SimulationRefined(sim, warm_start=False), learners.SimulationRefined(sim)):
+        cold.fit(train.fingertips, train.activations)
+        from_rest.clear()
+        cold.predict(test.fingertips[1:3])
+        assert len(from_rest) == 2 and cold.reservoir_ is None      # cold is the default
+
+
+def test_the_first_solve_is_softened_more_than_the_simulators_default(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    messages = []
+    solve = sim.solve
+
+    def recording_solve(a, x0=None, **kw):
+        res = solve(a, x0=x0, **kw)
+        if x0 is None:
+            messages.append((sim.soft_start_force, res.message))
+        return res
+
+    sim.solve = recording_solve
+    for force, stages in [(100.0, "2 stages"), (None, "1 stage ")]:
+        messages.clear()
+        refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor(), soft_start_force=force)
+        refined.fit(train.fingertips, train.activations).predict(test.fingertips[:1])
+        (used, message), = messages
+        assert used == (force or foamlab.simulator.SOFT_START_FORCE) and stages in message + " "
+        assert refined.last_errors_[0] < 1e-4
+    assert sim.soft_start_force == foamlab.simulator.SOFT_START_FORCE        # given back after the solve
+    for bad in (0.0, -5.0):
+        with pytest.raises(ValueError, match="soft_start_force"):
+            learners.SimulationRefined(sim, soft_start_force=bad).fit(train.fingertips, train.activations)
+    with pytest.raises(ValueError, match="damping_floor"):
+        learners.SimulationRefined(sim, damping_floor=np.nan).fit(train.fingertips, train.activations)
 
 
 def test_seed_poses_solve_training_poses_into_the_reservoir_at_fit(finger_data):
@@ -143,6 +172,17 @@ def test_a_refinement_step_at_a_bound_still_moves_the_other_activations():
     free = -np.linalg.solve(J.T @ J + 1e-9 * np.diag(np.diag(J.T @ J)), J.T @ r)
     clipped = np.clip(a + free, 0.0, 1.0) - a
     assert np.linalg.norm(J @ step + r) < 0.5 * np.linalg.norm(J @ clipped + r)
+
+
+def test_the_damping_floor_keeps_a_weak_tendon_from_crossing_its_range():
+    J = np.array([[1.0, 1e-4], [0.0, 1e-4]])            # tendon 1 barely moves the fingertips
+    r = np.array([-0.01, -0.001])
+    a = np.array([0.5, 0.5])
+    floored = learners.SimulationRefined(simulator=None)._step(J, r, a, lam=1e-3)
+    marquardt = learners.SimulationRefined(simulator=None, damping_floor=0.0)._step(J, r, a, lam=1e-3)
+    assert abs(marquardt[1]) > 0.4                      # to its bound, for a micrometre
+    assert abs(floored[1]) < 0.05
+    assert abs(floored[0] - 0.01) < 1e-3                # the strong tendon still does the work
 
 
 def test_mlp_training_lowers_its_loss(finger_data):
