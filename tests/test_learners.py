@@ -67,18 +67,25 @@ def test_local_linear_beats_nearest_neighbour_and_refinement_beats_both(finger_d
     np.testing.assert_allclose(refined.last_errors_.mean(), err["refined"], rtol=1e-3, atol=1e-8)
 
 
-def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_data):
-    hand, train, test = finger_data
-    sim = foamlab.Simulator(hand)
+def _record_solves_from_rest(sim):
+    """A list that gets (soft-start threshold, message) of every solve from rest."""
     from_rest = []
     solve = sim.solve
 
-    def counting_solve(a, x0=None, **kw):
+    def recording_solve(a, x0=None, **kw):
+        res = solve(a, x0=x0, **kw)
         if x0 is None:
-            from_rest.append(np.asarray(a).copy())
-        return solve(a, x0=x0, **kw)
+            from_rest.append((sim.soft_start_force, res.message))
+        return res
 
-    sim.solve = counting_solve
+    sim.solve = recording_solve
+    return from_rest
+
+
+def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    from_rest = _record_solves_from_rest(sim)
     refined = learners.SimulationRefined(sim, warm_start=True).fit(train.fingertips, train.activations)
     from_rest.clear()                                   # fit solved one pose for the tendon groups
     refined.predict(test.fingertips[:1])
@@ -96,16 +103,7 @@ def test_refinement_warm_starts_each_query_from_the_poses_it_has_solved(finger_d
 def test_the_first_solve_is_softened_more_than_the_simulators_default(finger_data):
     hand, train, test = finger_data
     sim = foamlab.Simulator(hand)
-    messages = []
-    solve = sim.solve
-
-    def recording_solve(a, x0=None, **kw):
-        res = solve(a, x0=x0, **kw)
-        if x0 is None:
-            messages.append((sim.soft_start_force, res.message))
-        return res
-
-    sim.solve = recording_solve
+    messages = _record_solves_from_rest(sim)
     for force, stages in [(100.0, "2 stages"), (None, "1 stage ")]:
         messages.clear()
         refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor(), soft_start_force=force)
