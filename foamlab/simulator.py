@@ -347,6 +347,7 @@ class Simulator:
         # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
         self._factor = _FACTORS[self.linear_solver](self._pattern)
         self._spare = _FACTORS[self.linear_solver](self._pattern)
+        self._storage = None         # a third factor, made when first needed (_try_factorize)
         self.forget()
 
     def forget(self):
@@ -371,6 +372,11 @@ class Simulator:
         self._factor_owner = None    # the SolveResult whose solve left self._factor
         self._memory = None          # quasi-Newton curvature pairs on top of self._factor
         self._tau = 1e-4             # last diagonal shift that made the Hessian PD
+        # the exact factor at one equilibrium, kept out of the factor rotation so that a
+        # second warm start from that equilibrium needs no refactorisation: (result,
+        # factor, axial springs), and the result whose factor is to be kept next
+        self._kept = None
+        self._protect = None
 
     # ------------------------------------------------------- energy and derivatives
     def _evaluate(self, x, a, f_const, want_hess=False, project=False):
@@ -550,7 +556,7 @@ class Simulator:
         if isinstance(x0, SolveResult):
             start_a, start_f = x0.activations, x0.forces
             x_start = x0.x
-            if x0 is not self._factor_owner and x0.converged:
+            if x0 is not self._factor_owner and x0.converged and not self._restore_kept(x0):
                 self._factor_at(x0)
         elif x0 is None:
             x_start = self.rest
@@ -669,7 +675,25 @@ class Simulator:
         if g is None or not self._try_factorize():
             self._factor_valid, self._factor_owner = False, None
             return False
-        self._factor_owner = res
+        self._factor_owner = self._protect = res
+        return True
+
+    def _restore_kept(self, res: SolveResult) -> bool:
+        """Make the kept exact factor at ``res`` the current one, if there is one: what
+        :meth:`_factor_at` would make, without the refactorisation. A fitting loop
+        (simulation-refined IK, posing) starts several trial solves from the same
+        equilibrium, one after another when a trial is rejected."""
+        if self._protect is res and self._factor_valid:
+            # no factorisation since the one at res: it is still the current factor
+            self._factor_owner, self._memory = res, None
+            return True
+        if self._kept is None or self._kept[0] is not res:
+            return False
+        _owner, factor, axial = self._kept
+        self._kept, self._storage = None, self._factor
+        self._factor, self._factor_axial = factor, axial
+        self._factor_valid, self._memory = True, None
+        self._factor_owner = self._protect = res
         return True
 
     def _result(self, x, a, f, stats, stages, seconds):
@@ -866,7 +890,16 @@ class Simulator:
         one. On failure (not positive definite) the current factor is untouched."""
         if not self._spare.factorize(self._data):
             return False
-        self._factor, self._spare = self._spare, self._factor
+        if self._protect is not None and self._factor_valid:
+            # the current factor is the exact one at an equilibrium: keep it aside
+            if self._storage is None:       # the factor kept before is overwritten
+                self._storage = (self._kept[1] if self._kept is not None
+                                 else _FACTORS[self.linear_solver](self._pattern))
+            self._kept = (self._protect, self._factor, self._factor_axial)
+            self._factor, self._spare, self._storage = self._spare, self._storage, None
+        else:
+            self._factor, self._spare = self._spare, self._factor
+        self._protect = None
         self._factor_axial = self._data_axial
         self._factor_valid = True
         return True

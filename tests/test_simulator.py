@@ -236,6 +236,37 @@ def test_a_warm_start_from_an_equilibrium_is_never_softened(four_finger_sim):
     assert small.converged and "soft" not in small.message
 
 
+def _counting_factorisations(sim):
+    calls = []
+    factorize = sim._try_factorize
+    sim._try_factorize = lambda: calls.append(1) or factorize()
+    return calls
+
+
+def test_a_second_warm_start_from_the_same_equilibrium_reuses_its_exact_factor(four_finger_sim):
+    """As a fitting loop does after a rejected trial: the exact factor at the start is
+    kept aside, not refactorised, and the answer is the same bit for bit."""
+    sim, twin = four_finger_sim.copy(), four_finger_sim.copy()
+    calls, twin_calls = _counting_factorisations(sim), _counting_factorisations(twin)
+    answers = []
+    for s in (sim, twin):
+        start = s.solve(np.full(10, 0.3))
+        s.fingertip_jacobian(start)                          # the exact factor at start
+        first = s.solve(np.full(10, 0.5), x0=start)          # a trial that refactorises
+        assert first.converged and first.factorizations >= 1
+        if s is twin:
+            twin.forget()                                    # twin: no kept factor to reuse
+        before = len(calls if s is sim else twin_calls)
+        second = s.solve(np.full(10, 0.45), x0=start)        # the next trial from start
+        answers.append((second, len(calls if s is sim else twin_calls) - before))
+    (kept, n_kept), (fresh, n_fresh) = answers
+    assert kept.converged and n_kept == n_fresh - 1          # one factorisation saved
+    np.testing.assert_array_equal(kept.x, fresh.x)
+    third = sim.solve(np.full(10, 0.4), x0=start)            # and again, after a solve in between
+    sim.forget()
+    np.testing.assert_array_equal(third.x, sim.solve(np.full(10, 0.4), x0=start).x)
+
+
 def test_the_soft_start_saves_most_factorisations_of_a_cold_anthropomorphic_solve():
     from foamlab.datasets import Dataset
 
