@@ -303,7 +303,7 @@ class SimulationRefined(_Learner):
     Marquardt damping (1.88 s against 2.39 s; 26 factorisations against 38; errors
     0.0021 mm mean against 0.0038, at most 0.017 mm against 0.051); on the
     four-finger hand it cost 4 % on the mean (60 targets, 0.349 s against 0.335 s;
-    the median 4 % lower).
+    the median 4 % lower). Idle, on 60 anthropomorphic targets: 1.56 s against 1.74 s.
 
     With ``warm_start`` (on by default only where ``seed_poses`` is given) every pose
     solved is kept (:class:`foamlab.warmstart.Reservoir`, the latest
