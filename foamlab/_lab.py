@@ -23,6 +23,10 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networki
                  "--disable-component-update", "--disable-sync", "--no-first-run",
                  "--disable-default-apps", "--disable-extensions"]
 TOKEN = "foamlab-test"
+#: anywidget's page error when a widget's module took over 2 s to load; foamlab's view
+#: recovers from it (relinkModel in handview.js; tests/test_browser.py makes it happen),
+#: so :meth:`LabPage.errors` does not count it. The tests that use a view check it works.
+ANYWIDGET_GAVE_UP = "[anywidget] Failed to initialize model"
 
 
 def chromium_path() -> str | None:
@@ -237,7 +241,8 @@ class LabPage:
             }
             return out; }""")
         console = [c for c in self.console
-                   if c.startswith("pageerror") or c.startswith("error: view:") or "Error setting state" in c]
+                   if (c.startswith("pageerror") and ANYWIDGET_GAVE_UP not in c)
+                   or c.startswith("error: view:") or "Error setting state" in c]
         return outputs + console
 
     # ---------------------------------------------------------- the 3D view

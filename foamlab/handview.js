@@ -14,10 +14,11 @@
 //                  color, tip_radius}]   (indices into the layer's transmitted nodes)
 //   markers      [{name, points f32, color, radius}]
 //   picked       [{layer, node}]
-//   foam_opacity, height
+//   foam_opacity, height, status
+//   _key (this model's name in the page), _serial (counts Python's changes of the above)
 // Python -> JS custom messages: {type: "pose", layer, seq, t_send} + [positions, rgb];
-//   {type: "reset_camera"}; {type: "opacity", value}
-// JS -> Python (model.send): {type: "ready"}, {type: "frame", seq, layer, t_send,
+//   {type: "reset_camera"}; {type: "resent", state, poses}
+// JS -> Python (model.send): {type: "ready", serial, seq, relinked}, {type: "frame", seq, layer, t_send,
 //   t_recv, t_drawn, bytes}, {type: "pick", layer, face, bary, node, face_nodes, point},
 //   {type: "drag", phase: "start"|"move"|"end", layer, node, point}
 
@@ -119,6 +120,30 @@ function applyPose(layer, posBytes, rgbBytes) {
     for (let i = kOff[k]; i < kOff[k + 1]; i++) { const j = 3 * kNodes[i]; x += X[j]; y += X[j + 1]; z += X[j + 2]; }
     tips[k].position.set(x / n, y / n, z / n);
   }
+}
+
+// anywidget (0.9 to 0.11) gives a widget's module 2 s to load and bind; past that (a busy
+// page, a loaded machine) it gives up on the model ("[anywidget] Failed to initialize
+// model.") and drops every later message from Python to it, so the view would freeze.
+// Once the view is drawn the wait is over either way: hand the model's messages straight
+// to ipywidgets' own handler. What was dropped before, Python sends again when the view
+// says which state (serial) and pose (seq) it has (HandView._on_ready).
+async function relinkModel(model) {
+  const manager = model.widget_manager, key = model.get("_key");
+  if (!manager || !manager._models || !key) return false;          // a static page: no kernel
+  const settled = Promise.allSettled(Object.values(manager._models));
+  const models = await Promise.race([settled, new Promise(done => setTimeout(() => done([]), 10000))]);
+  const backbone = models.map(r => r.value).find(m => m && m.get && m.get("_key") === key);
+  if (!backbone || !backbone.comm) return false;
+  if (backbone.__foamlabRelinked) return true;
+  let proto = Object.getPrototypeOf(backbone);
+  const waiting = proto._handle_comm_msg;                          // anywidget's, which awaits
+  while (proto && proto._handle_comm_msg === waiting) proto = Object.getPrototypeOf(proto);
+  if (!proto || typeof proto._handle_comm_msg !== "function") return false;
+  const direct = proto._handle_comm_msg;
+  backbone.comm.on_msg(msg => direct.call(backbone, msg));
+  backbone.__foamlabRelinked = true;
+  return true;
 }
 
 async function render({ model, el }) {
@@ -272,7 +297,7 @@ async function render({ model, el }) {
   };
 
   // frame loop; the first frame drawn after a pose is acknowledged (latency probe)
-  let pending = null, rafId = 0;
+  let pending = null, rafId = 0, lastSeq = 0;
   const frameLog = [];
   function loop() {
     rafId = requestAnimationFrame(loop);
@@ -288,6 +313,7 @@ async function render({ model, el }) {
   }
   function onPose(meta, posBytes, rgbBytes) {
     const t_recv = wallNow();
+    lastSeq = Math.max(lastSeq, meta.seq);
     const layer = layers.get(meta.layer);
     if (!layer) return;
     applyPose(layer, posBytes, rgbBytes);
@@ -322,6 +348,10 @@ async function render({ model, el }) {
   const onCustom = guarded("drawing a pose", (msg, buffers) => {
     if (msg.type === "pose") onPose(msg, buffers[0], buffers[1]);
     else if (msg.type === "reset_camera") resetCamera();
+    else if (msg.type === "resent") {
+      console.info(`foamlab view: Python sent again what this view missed (state: ${msg.state}, poses: ${msg.poses})`);
+      (globalThis.__foamlabResent ||= []).push(msg);
+    }
   });
   model.on("msg:custom", onCustom);
 
@@ -398,7 +428,9 @@ async function render({ model, el }) {
 
   // for tests and the benchmark: the page can reach each view
   (globalThis.__foamlabViews ||= []).push({ viewer, layers, frameLog, resetCamera, THREE, el: wrap });
-  model.send({ type: "ready" });
+  let relinked = false;
+  try { relinked = await relinkModel(model); } catch (err) { console.warn("foamlab view: could not relink its model", err); }
+  model.send({ type: "ready", serial: model.get("_serial") ?? 0, seq: lastSeq, relinked });
 
   return () => {                                   // the view was removed
     cancelAnimationFrame(rafId); resize.disconnect();

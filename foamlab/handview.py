@@ -24,6 +24,7 @@ import base64
 import json
 import threading
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -117,10 +118,12 @@ class HandView(anywidget.AnyWidget):
     foam_opacity = t.Float(1.0).tag(sync=True)
     height = t.Int(420).tag(sync=True)
     status = t.Unicode("").tag(sync=True)
+    _key = t.Unicode("").tag(sync=True)
+    _serial = t.Int(0).tag(sync=True)
 
     def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self._meshcat_js = _meshcat_bundle()
+        # in the model's first state, not in an update: a page can drop updates (_on_ready)
+        super().__init__(_meshcat_js=_meshcat_bundle(), _key=uuid.uuid4().hex, **kwargs)
         self._seq = 0
         self._revision = 0           # of the layers' specs: the page redraws a layer whose revision changed
         self._lock = threading.Lock()
@@ -193,8 +196,7 @@ class HandView(anywidget.AnyWidget):
             for layer in self.layers:      # kept silently, for views opened later
                 if layer["id"] == layer_id:
                     layer["positions"], layer["tendon_rgb"] = pos, rgb
-        self.send({"type": "pose", "layer": layer_id, "seq": seq, "t_send": time.time() * 1e3},
-                  buffers=[pos, rgb])
+        self._send_pose_message(layer_id, seq, pos, rgb)
         return seq
 
     def set_markers(self, name: str, points, color: int = 0x2CA02C, radius: float = 0.0025) -> None:
@@ -221,6 +223,7 @@ class HandView(anywidget.AnyWidget):
         if kind == "frame":
             self.frames.append(content)
         elif kind == "ready":
+            self._on_ready(content)
             self.ready.set()
         elif kind == "error":
             self.errors.append(str(content.get("message", "")))
@@ -236,6 +239,32 @@ class HandView(anywidget.AnyWidget):
                         None if point is None else np.asarray(point, float),
                         None if surface is None else np.asarray(surface, float))
             self._dispatch(self._drag_callbacks, drag)
+
+    @t.observe("_meshcat_js", "layers", "markers", "picked", "foam_opacity", "height", "status")
+    def _count_change(self, _change):
+        self._serial += 1
+
+    def _on_ready(self, content):
+        """A view was drawn: send again what it missed. Its state is behind when the page
+        dropped updates (anywidget drops a model's messages when its module took over 2 s
+        to load; see relinkModel in handview.js); its pose is behind then, and in any view
+        opened after poses were sent (a pose lives only in messages)."""
+        state_behind = content.get("serial", self._serial) != self._serial
+        if state_behind:
+            self.send_state()
+        latest = []
+        if content.get("seq", self._seq) != self._seq:
+            with self._lock:
+                latest = [(layer["id"], layer["positions"], layer["tendon_rgb"]) for layer in self.layers]
+                seq = self._seq
+            for layer_id, pos, rgb in latest:
+                self._send_pose_message(layer_id, seq, pos, rgb)
+        if state_behind or latest:
+            self.send({"type": "resent", "state": state_behind, "poses": len(latest)})
+
+    def _send_pose_message(self, layer_id, seq, pos, rgb):
+        self.send({"type": "pose", "layer": layer_id, "seq": seq, "t_send": time.time() * 1e3},
+                  buffers=[pos, rgb])
 
     def _dispatch(self, callbacks, event):
         for callback in callbacks:

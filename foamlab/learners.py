@@ -389,14 +389,7 @@ class SimulationRefined(_Learner):
 
         if self.reservoir_ is not None:
             return solve_warm(self.simulator, a, self.reservoir_)[0]
-        sim = self.simulator
-        kept = sim.soft_start_force
-        if self.soft_start_force is not None:
-            sim.soft_start_force = self.soft_start_force
-        try:
-            return sim.solve(a)
-        finally:
-            sim.soft_start_force = kept
+        return self.simulator.solve(a, soft_start_force=self.soft_start_force)
 
     def _keep(self, res):
         if self.reservoir_ is not None:

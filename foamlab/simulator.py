@@ -501,7 +501,8 @@ class Simulator:
 
     # ------------------------------------------------------------------ solving
     def solve(self, activations, x0=None, forces=None, *, strict: bool | None = None,
-              max_iter: int | None = None, continuation: bool = True) -> SolveResult:
+              max_iter: int | None = None, continuation: bool = True,
+              soft_start_force: float | None = None) -> SolveResult:
         """Static equilibrium for normalised tendon activations in [0, 1].
 
         Parameters
@@ -520,6 +521,8 @@ class Simulator:
         continuation : fall back to load continuation if Newton alone fails (turn it
             off for a guessed ``x0`` that is not an equilibrium of any activations:
             the caller then retries from a real one).
+        soft_start_force : the pull (N) above which this solve starts softened (below;
+            default: the simulator's :attr:`soft_start_force`; ``math.inf``: never).
 
         Newton's method with the exact Hessian and a backtracking Armijo line search
         on the energy that also rejects element inversion (J <= 0). Where the exact
@@ -551,6 +554,10 @@ class Simulator:
         f = self._check_forces(forces)
         strict = self.strict if strict is None else bool(strict)
         max_iter = self.max_iter if max_iter is None else int(max_iter)
+        if soft_start_force is None:
+            soft_start_force = self.soft_start_force
+        elif not (isinstance(soft_start_force, (int, float)) and soft_start_force > 0):
+            raise ValueError(f"soft_start_force must be a force > 0 (N), got {soft_start_force!r}")
         start_a = np.zeros_like(a)
         start_f = None
         if isinstance(x0, SolveResult):
@@ -569,7 +576,8 @@ class Simulator:
             raise ValueError("x0 inverts at least one element (J <= 0); start from a valid state")
         loads = self._loads(f)
         warm = isinstance(x0, SolveResult) and x0.converged
-        x_soft, soft = (x_start, None) if warm else self._soft_start(x_start, a, loads, max_iter)
+        x_soft, soft = (x_start, None) if warm else self._soft_start(x_start, a, loads, max_iter,
+                                                                              soft_start_force)
         x, stats = self._newton(x_soft, a, loads, max_iter, allow_reuse=x0 is not None)
         if soft is not None:
             stats["iterations"] += soft["iterations"]
@@ -588,10 +596,10 @@ class Simulator:
                               f"after {res.iterations} iterations)")
         return res
 
-    def _soft_start(self, x, a, loads, max_iter):
+    def _soft_start(self, x, a, loads, max_iter, threshold):
         """Penalty continuation from a start that is no nearby equilibrium: where the
         tendons at ``x`` are stretched past their contracted lengths so far that they
-        would pull with more than ``soft_start_force``, solve first with the tendon
+        would pull with more than ``threshold`` N, solve first with the tendon
         stiffness cut tenfold (as often as needed, at most 4 times, each stage to a
         loose SOFT_STAGE_TOL) and raise it stage by stage back to k_t. The foam then
         bends to about its final shape in a well-conditioned problem, and the stiff
@@ -602,13 +610,13 @@ class Simulator:
         15 factorisations each instead of 49 (0.55 s instead of 1.9 s). A stage that
         fails ends the softening where it got to. Returns (x, work done: iterations,
         factorizations, stages that converged), or (x, None) where no stage is needed."""
-        if self.soft_start_force is None or not self.hand.n_tendons:
+        if threshold is None or not self.hand.n_tendons:
             return x, None
         stretch = self.tendon_lengths(x) - self.contracted_lengths(a)
         k_full = self.tendon_stiffness
         pull = k_full * max(float(stretch.max()), 0.0)
         ks = [k_full]
-        while pull * ks[0] / k_full > self.soft_start_force and len(ks) <= 4:
+        while pull * ks[0] / k_full > threshold and len(ks) <= 4:
             ks.insert(0, ks[0] / 10.0)
         if len(ks) == 1:
             return x, None

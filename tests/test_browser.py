@@ -309,3 +309,61 @@ def test_errors_finds_a_failed_widget_scrolled_far_out_of_view(lab):
     finally:
         page.close()
         lab.stop_kernels()
+
+
+SLOW_MODULE_VIEW = '''import time
+import numpy as np
+import foamlab
+from foamlab.handview import HandView, _ESM
+from foamlab.viz import HandScene
+
+class SlowToLoad(HandView):
+    """The view's module made to take 3 s to load, as on a busy page: anywidget gives a
+    module 2 s, then drops the model's messages from Python."""
+    _esm = "await new Promise(done => setTimeout(done, 3000));\\n" + _ESM.read_text()
+
+hand = foamlab.hands.four_finger()
+scene = HandScene(hand, view=SlowToLoad(height=300))   # the hand: an update of the new model
+scene.update(hand.nodes + [0.0, 0.0, 0.01])             # a pose while the module still loads
+scene.view'''
+
+#: after the view is drawn (anywidget's wait given up): one more pose, lifted 20 mm
+LATER_POSE = '''time.sleep(5.0)
+scene.update(hand.nodes + [0.0, 0.0, 0.02])'''
+
+
+def test_a_view_whose_module_loads_slowly_still_draws_every_later_pose(lab):
+    """anywidget (0.9-0.11) gives up on a model whose module takes over 2 s to load and
+    drops its messages from Python; the view relinks the model's messages and Python
+    sends again what the view missed (HandView._on_ready)."""
+    import nbformat
+
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(SLOW_MODULE_VIEW),
+                                         nbformat.v4.new_code_cell(LATER_POSE)])
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nbformat.write(nb, lab.root / "zz_slow_view.ipynb")
+    page = LabPage(lab, "zz_slow_view.ipynb")
+    try:
+        page.run_all(120)
+        drawn_z = """() => { const v = (globalThis.__foamlabViews || [])[0];
+            const layer = v && v.layers.get("foamlab");
+            return layer ? Array.from(layer.X.subarray(0, 3 * layer.nV)).filter((_, i) => i % 3 == 2) : null; }"""
+        page.page.wait_for_function(f"() => ({drawn_z})() !== null", timeout=30_000)
+        hand = foamlab.hands.four_finger()
+        nodes = np.frombuffer(bytes(page.page.evaluate(
+            "() => Array.from(new Uint8Array(globalThis.__foamlabViews[0].layers.get('foamlab').nodes.buffer))")),
+            np.uint32)
+        deadline = time.time() + 20
+        while time.time() < deadline:
+            z = np.array(page.page.evaluate(drawn_z))
+            if np.allclose(z, hand.nodes[nodes, 2] + 0.02, atol=1e-6):
+                break
+            time.sleep(0.2)
+        np.testing.assert_allclose(z, hand.nodes[nodes, 2] + 0.02, atol=1e-6)
+        resent = page.page.evaluate("() => globalThis.__foamlabResent || []")
+        assert [r["state"] for r in resent] == [True], \
+            f"the page dropped no update ({resent}): does anywidget still give up on a slow module?"
+        assert page.errors() == [], page.errors()
+    finally:
+        page.close()
+        lab.stop_kernels()

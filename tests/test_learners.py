@@ -75,7 +75,7 @@ def _record_solves_from_rest(sim):
     def recording_solve(a, x0=None, **kw):
         res = solve(a, x0=x0, **kw)
         if x0 is None:
-            from_rest.append((sim.soft_start_force, res.message))
+            from_rest.append((kw.get("soft_start_force") or sim.soft_start_force, res.message))
         return res
 
     sim.solve = recording_solve

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 
@@ -532,3 +534,19 @@ def test_a_tendon_at_its_limit_has_no_activation_sensitivity(finger):
 def test_bad_force_limits_are_refused(finger, value, word):
     with pytest.raises(ValueError, match=word):
         Simulator(finger, max_tension=value)
+
+
+def test_one_solve_can_start_softer_than_the_simulators_setting(four_finger):
+    hand = four_finger
+    sim = foamlab.Simulator(hand)
+    a = np.full(hand.n_tendons, 0.6)
+    default = sim.solve(a)
+    softer = sim.solve(a, soft_start_force=1.0)
+    never = sim.solve(a, soft_start_force=math.inf)
+    assert "soft start" in softer.message and "soft start" not in never.message
+    assert softer.converged and never.converged and default.converged
+    np.testing.assert_allclose(softer.x, never.x, atol=1e-6)           # the same equilibrium
+    assert sim.soft_start_force == foamlab.simulator.SOFT_START_FORCE    # the setting untouched
+    for bad in (0.0, -1.0, "100", np.nan):
+        with pytest.raises(ValueError, match="soft_start_force"):
+            sim.solve(a, soft_start_force=bad)

@@ -189,3 +189,34 @@ def test_a_static_page_draws_the_hand_in_headless_chromium(tmp_path, four_finger
     empty = _screenshot(scene.save_html(tmp_path / "empty.html"), tmp_path / "empty.png")
     assert foam_fraction(empty) < 1e-4
     assert foam_fraction(shot) > 0.01
+
+
+def test_a_view_that_missed_updates_gets_the_state_and_the_latest_pose_again(four_finger, flexed, monkeypatch):
+    scene = HandScene(four_finger)
+    view = scene.view
+    serial_at_open = view._serial
+    scene.mark_nodes([0, 1])                                 # a change of state the page may miss
+    scene.update(flexed)
+    rec = Recorder(view, monkeypatch)
+    resent = []
+    monkeypatch.setattr(view, "send_state", lambda key=None: resent.append(key))
+    view._on_msg(None, {"type": "ready", "serial": view._serial, "seq": view._seq}, [])
+    assert resent == [] and rec.sent == []                   # a view that has everything: nothing again
+    view._on_msg(None, {"type": "ready", "serial": serial_at_open, "seq": 0}, [])
+    assert resent == [None]                                  # behind: the whole state again
+    (content, (positions, _)), resent_note = rec.sent        # and the latest pose
+    assert resent_note == ({"type": "resent", "state": True, "poses": 1}, None)
+    assert content["type"] == "pose" and content["seq"] == view._seq
+    drawn = np.frombuffer(view.layers[0]["nodes"], np.uint32)
+    np.testing.assert_allclose(np.frombuffer(positions, np.float32).reshape(-1, 3), flexed.x[drawn], atol=1e-7)
+    assert view.ready.is_set()
+
+
+def test_every_change_python_makes_to_a_view_counts(four_finger):
+    scene = HandScene(four_finger)
+    view = scene.view
+    before = view._serial
+    scene.mark_nodes([0, 1])
+    view.foam_opacity = 0.5
+    assert view._serial == before + 2
+    assert view._meshcat_js and view._key            # in the model's first state, not in an update
