@@ -142,8 +142,10 @@ def _shift_drag(page, start, end, steps: int = 10, release: bool = True):
 def test_studio_click_adds_a_via_point_drag_moves_it_undo_restores(lab):
     page = LabPage(lab, "07_tendon_design_studio.ipynb")
     try:
-        page.run_all(RUN_ALL_LIMIT_S)
+        seconds = page.run_all(RUN_ALL_LIMIT_S + 60)
         assert page.errors() == [], page.errors()
+        assert seconds < RUN_ALL_LIMIT_S, f"07: Run All took {seconds:.0f} s"   # its promptness test
+        print(json.dumps({"notebook": "07_tendon_design_studio.ipynb", "run_all_s": round(seconds, 1)}))
         page.scroll_to_cell("RoutingStudio(hand)")
         page.page.wait_for_function("() => (globalThis.__foamlabViews || []).length > 0", timeout=30_000)
         hand = foamlab.hands.four_finger()
@@ -245,8 +247,9 @@ def test_notebook_03_cell_by_cell(lab):
         lab.stop_kernels()
 
 
+#: 03 and 07 are run by Run All in their own tests above, which check the same
 @pytest.mark.parametrize("name", sorted(p.name for p in NOTEBOOKS.glob("[0-9][0-9]_*.ipynb")
-                                        if not p.name.startswith("03_")))
+                                        if not p.name.startswith(("03_", "07_"))))
 def test_every_notebook_runs_all_promptly(lab, name):
     page = LabPage(lab, name)
     try:
