@@ -18,7 +18,7 @@
 //   _key (this model's name in the page), _serial (counts Python's changes of the above)
 // Python -> JS custom messages: {type: "pose", layer, seq, t_send} + [positions, rgb];
 //   {type: "reset_camera"}; {type: "resent", state, poses}
-// JS -> Python (model.send): {type: "ready", serial, seq, relinked}, {type: "frame", seq, layer, t_send,
+// JS -> Python (model.send): {type: "ready", serial, seq}, {type: "frame", seq, layer, t_send,
 //   t_recv, t_drawn, bytes}, {type: "pick", layer, face, bary, node, face_nodes, point},
 //   {type: "drag", phase: "start"|"move"|"end", layer, node, point}
 
@@ -428,9 +428,8 @@ async function render({ model, el }) {
 
   // for tests and the benchmark: the page can reach each view
   (globalThis.__foamlabViews ||= []).push({ viewer, layers, frameLog, resetCamera, THREE, el: wrap });
-  let relinked = false;
-  try { relinked = await relinkModel(model); } catch (err) { console.warn("foamlab view: could not relink its model", err); }
-  model.send({ type: "ready", serial: model.get("_serial") ?? 0, seq: lastSeq, relinked });
+  try { await relinkModel(model); } catch (err) { console.warn("foamlab view: could not relink its model", err); }
+  model.send({ type: "ready", serial: model.get("_serial") ?? 0, seq: lastSeq });
 
   return () => {                                   // the view was removed
     cancelAnimationFrame(rafId); resize.disconnect();

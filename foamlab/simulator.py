@@ -521,8 +521,9 @@ class Simulator:
         continuation : fall back to load continuation if Newton alone fails (turn it
             off for a guessed ``x0`` that is not an equilibrium of any activations:
             the caller then retries from a real one).
-        soft_start_force : the pull (N) above which this solve starts softened (below;
-            default: the simulator's :attr:`soft_start_force`; ``math.inf``: never).
+        soft_start_force : this solve's threshold (N) for the soft start described
+            below (default: the simulator's :attr:`soft_start_force`; ``math.inf``: never
+            soften).
 
         Newton's method with the exact Hessian and a backtracking Armijo line search
         on the energy that also rejects element inversion (J <= 0). Where the exact
@@ -556,7 +557,8 @@ class Simulator:
         max_iter = self.max_iter if max_iter is None else int(max_iter)
         if soft_start_force is None:
             soft_start_force = self.soft_start_force
-        elif not (isinstance(soft_start_force, (int, float)) and soft_start_force > 0):
+        elif isinstance(soft_start_force, bool) or not (isinstance(soft_start_force, (int, float))
+                                                          and soft_start_force > 0):
             raise ValueError(f"soft_start_force must be a force > 0 (N), got {soft_start_force!r}")
         start_a = np.zeros_like(a)
         start_f = None

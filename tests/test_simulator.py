@@ -547,6 +547,6 @@ def test_one_solve_can_start_softer_than_the_simulators_setting(four_finger):
     assert softer.converged and never.converged and default.converged
     np.testing.assert_allclose(softer.x, never.x, atol=1e-6)           # the same equilibrium
     assert sim.soft_start_force == foamlab.simulator.SOFT_START_FORCE    # the setting untouched
-    for bad in (0.0, -1.0, "100", np.nan):
+    for bad in (0.0, -1.0, "100", np.nan, True):
         with pytest.raises(ValueError, match="soft_start_force"):
             sim.solve(a, soft_start_force=bad)
