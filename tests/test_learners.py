@@ -294,6 +294,19 @@ def test_mlps_trained_jointly_match_mlps_trained_alone():
         learners.MLP(epochs=0).fit(X, Y)
 
 
+def test_the_batched_adam_update_is_the_per_tensor_one_bit_for_bit(monkeypatch):
+    import torch
+
+    rng = np.random.default_rng(1)
+    X, Y = rng.random((80, 6)), rng.random((80, 3))
+    fast = learners.fit_mlps(X, Y, seeds=[0, 1], epochs=3)
+    adam = torch.optim.Adam
+    monkeypatch.setattr(torch.optim, "Adam", lambda params, **kw: adam(params, **{**kw, "foreach": False}))
+    loop = learners.fit_mlps(X, Y, seeds=[0, 1], epochs=3)
+    for a, b in zip(fast, loop):
+        np.testing.assert_array_equal(a.predict(X), b.predict(X))
+
+
 @pytest.mark.parametrize("make", [learners.NearestNeighbor, learners.Ridge, learners.LocalLinear,
                                   lambda: learners.MLP(epochs=2)])
 def test_a_one_tendon_hand_gets_one_column(make):
