@@ -18,10 +18,6 @@ RECORDED = sorted(DATA.glob("ik_fig9_*.json")) + sorted(DATA.glob("ik_table_*.js
 ANTHRO = ("ik_fig9_anthropomorphic.json", "ik_table_anthropomorphic.json")
 
 
-def _metadata(name):
-    return json.loads((DATA / name).read_text())["metadata"]
-
-
 @pytest.mark.parametrize("path", RECORDED, ids=lambda p: p.name)
 def test_a_recorded_comparison_was_scored_on_a_shipped_test_set(path):
     meta = json.loads(path.read_text())["metadata"]
@@ -44,15 +40,16 @@ def test_the_anthropomorphic_training_set_is_whole_and_of_the_shipped_hand(anthr
 
 @pytest.mark.parametrize("name", ANTHRO)
 def test_the_anthropomorphic_rows_were_trained_on_the_shipped_set(name, anthropomorphic_train):
-    meta = _metadata(name)
+    recorded = json.loads((DATA / name).read_text())
+    meta = recorded["metadata"]
     assert Path(meta["train"].split()[0]) == Path("data/anthropomorphic_train_100k.npz")
     assert ik._digest(anthropomorphic_train) == meta["train_digest"]
     # the rows up to 10,000 poses were scored before the 100,000 were done, on a
     # 10,000-pose run of the same seed: the same activations as this set's first 10,000
     assert meta["train_10k_digest"] != meta["train_digest"]
     np.testing.assert_array_equal(anthropomorphic_train.activations[:10_000],
-                                  sample_activations(10_000, 17, seed=meta["train_seed"]))
-    sizes = {r["size"] for r in json.loads((DATA / name).read_text())["rows"] if r["method"] != "ddpg_her"}
+                                  sample_activations(10_000, anthropomorphic_train.activations.shape[1], seed=meta["train_seed"]))
+    sizes = {r["size"] for r in recorded["rows"] if r["method"] != "ddpg_her"}
     assert max(sizes) == 100_000
 
 
