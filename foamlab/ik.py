@@ -242,7 +242,7 @@ PICKLABLE = ("nn", "ridge", "mlp", "local_linear")
 
 def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridge"),
                    sizes=(100, 300, 1000), seeds=(0, 1, 2), progress=print, done=(),
-                   on_row=None, models=None, sizes_for=None):
+                   on_row=None, models=None, sizes_for=None, jobs=None):
     """Rows of :func:`evaluate` results for each method, training size and (for the
     stochastic methods) seed. Training sets are the first ``size`` converged poses
     of ``train``, so each is contained in the next (as in the paper).
@@ -250,7 +250,10 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     ``done`` holds rows already computed (they are kept, not recomputed);
     ``on_row(rows)`` is called after each new row (to save it at once); ``models``
     is a folder where fitted models are stored and reused; ``sizes_for`` maps a
-    method to its own sizes (e.g. fewer for DDPG + HER, whose samples are solves).
+    method to its own sizes (e.g. fewer for DDPG + HER, whose samples are solves);
+    ``jobs`` processes refine the targets at once for the learners that can (the
+    simulation-refined ones, :class:`foamlab.learners.SimulationRefined`'s
+    ``n_jobs``; their rows say how many in ``jobs``).
 
     Example
     -------
@@ -281,8 +284,12 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         if name == "mlp" and models is not None:
             _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
         model, fit_s = _fit(name, size, seed, train, simulator, models)
+        if jobs is not None and "n_jobs" in model.get_params():
+            model.set_params(n_jobs=jobs)
         row = evaluate(model, simulator, test_targets, name)
         row.update(size=size, seed=seed, fit_s=fit_s)
+        if "n_jobs" in model.get_params():
+            row["jobs"] = L._worker_count(model.n_jobs, len(test_targets))
         if hasattr(model, "n_simulations_"):
             row["samples"] = int(model.n_simulations_)
         _add_row(row, rows, have, on_row, progress)
@@ -475,7 +482,7 @@ def _targets(test: Dataset, n_targets=None):
 
 
 def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets=None,
-            hand=None, models=None, sizes_for=None, progress=print, first_seed=0):
+            hand=None, models=None, sizes_for=None, progress=print, first_seed=0, jobs=None):
     """Learning curves by re-simulation, written to ``out_dir`` after every row.
 
     The predictions are re-simulated on the hand the datasets were made with: the
@@ -486,7 +493,8 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
     Rerun with the same arguments to resume: rows in ``out_dir/results.json`` are
     kept and fitted models in ``models`` (default ``out_dir/models``) reused. Seeds
     are ``first_seed`` ... ``first_seed + n_seeds - 1``: separate processes can run
-    different seeds into different folders, and :func:`merge` joins them.
+    different seeds into different folders, and :func:`merge` joins them. ``jobs``:
+    see :func:`learning_curve`.
     """
     from .simulator import Simulator
 
@@ -520,7 +528,7 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
     rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(first_seed, first_seed + n_seeds)),
                           progress=progress, done=done,
                           on_row=lambda rows: write_results(rows, out, meta),
-                          models=models, sizes_for=sizes_for)
+                          models=models, sizes_for=sizes_for, jobs=jobs)
     write_results(rows, out, meta)
     return rows
 
@@ -660,6 +668,9 @@ def main(argv=None):
                    help="only for datasets that do not store their hand: a built-in hand or a hand "
                         "file (.json); refused unless it is the hand the datasets were made with")
     c.add_argument("--models", default=None, help="model store (default OUT/models)")
+    c.add_argument("--jobs", type=int, default=None,
+                   help="processes refining the targets at once, for the simulation-refined methods "
+                        "(-1: one per CPU); the others run in this process")
     f.add_argument("--models", required=True, help="folder for the fitted models")
     f.add_argument("--jobs", type=int, default=1, help="processes fitting at once")
     args = parser.parse_args(argv)
@@ -678,7 +689,8 @@ def main(argv=None):
             return
         rows = ik.compare(args.train, args.test, args.out, methods, sizes, args.seeds,
                           args.targets, hand=args.hand, models=args.models,
-                          sizes_for={"ddpg_her": _ints(args.ddpg_sizes)}, first_seed=args.first_seed)
+                          sizes_for={"ddpg_her": _ints(args.ddpg_sizes)}, first_seed=args.first_seed,
+                          jobs=args.jobs)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")

@@ -317,6 +317,15 @@ class SimulationRefined(_Learner):
     softened first solve is faster (a guess leaves some elements crushed, and
     Newton's first steps from it are cut to 0.1-1 % by the line search).
 
+    ``n_jobs`` processes refine the targets of one ``predict`` at once (None or 1:
+    this process; -1: one per CPU), each with its own copy of the simulator and of
+    the reservoir. Each query is refined on its own, so without a warm start the
+    answers are the same bits in any number of processes; with one, each process's
+    reservoir grows with its own queries only (answers within the tolerance of each
+    other), and this object's reservoir keeps only the poses solved in this process.
+    The processes start afresh for each ``predict`` (about a second): worth it for
+    batches of targets, not for one.
+
     Example
     -------
     >>> import foamlab, numpy as np
@@ -336,12 +345,13 @@ class SimulationRefined(_Learner):
 
     def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
                  warm_start=None, reservoir_size=5000, seed_poses=0, seed=0,
-                 soft_start_force=100.0, damping_floor=1e-2):
+                 soft_start_force=100.0, damping_floor=1e-2, n_jobs=None):
         self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
         self.low, self.high = low, high
         self.warm_start, self.reservoir_size = warm_start, reservoir_size
         self.seed_poses, self.seed = seed_poses, seed
         self.soft_start_force, self.damping_floor = soft_start_force, damping_floor
+        self.n_jobs = n_jobs
 
     def fit(self, fingertips, activations):
         from .warmstart import Reservoir, tendon_groups
@@ -355,6 +365,7 @@ class SimulationRefined(_Learner):
             raise ValueError(f"soft_start_force must be a force > 0 (N) or None, got {self.soft_start_force!r}")
         if not (np.isfinite(self.damping_floor) and self.damping_floor >= 0):
             raise ValueError(f"damping_floor must be a number >= 0, got {self.damping_floor!r}")
+        _worker_count(self.n_jobs, 1)   # checked here too: a wrong n_jobs costs no fitting
         warm = bool(self.seed_poses) if self.warm_start is None else bool(self.warm_start)
         reservoir = Reservoir(self.reservoir_size, *tendon_groups(self.simulator)) if warm else None
         if self.seed_poses and self.seed_poses > reservoir.size:
@@ -380,9 +391,14 @@ class SimulationRefined(_Learner):
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)
         A = self._clip(self.base_.predict(X))
+        jobs = _worker_count(self.n_jobs, len(X))
+        if jobs > 1:
+            refined = _refine_in_processes(self, A, X, jobs)
+        else:
+            refined = (self._refine(a, target) for a, target in zip(A, X))
         errors = np.zeros(len(X))
-        for i, target in enumerate(X):
-            A[i], errors[i] = self._refine(A[i], target)
+        for i, (a, error) in enumerate(refined):
+            A[i], errors[i] = a, error
         self.last_errors_ = errors
         return A
 
@@ -456,6 +472,58 @@ class SimulationRefined(_Learner):
             else:
                 break
         return a, float(np.linalg.norm(r.reshape(-1, 3), axis=1).mean())
+
+
+def _worker_count(n_jobs, n_tasks) -> int:
+    import os
+
+    if n_jobs is None:
+        return 1
+    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs == 0 or n_jobs < -1:
+        raise ValueError(f"n_jobs must be None, -1 (one process per CPU) or a whole number >= 1, "
+                         f"got {n_jobs!r}")
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, min(int(n_jobs) if n_jobs > 0 else cpus, n_tasks))
+
+
+_WORKER_MODEL = None
+
+
+def _start_refine_worker(model_bytes):
+    import pickle
+
+    from threadpoolctl import threadpool_limits
+
+    global _WORKER_MODEL
+    threadpool_limits(1)          # one core per process: the processes are the parallelism
+    _WORKER_MODEL = pickle.loads(model_bytes)
+
+
+def _refine_in_worker(task):
+    a, target = task
+    return _WORKER_MODEL._refine(a, target)
+
+
+def _refine_in_processes(model, A, X, jobs):
+    """Refine each (guess, target) pair in ``jobs`` spawned processes, one query per
+    task (queries differ up to fivefold in time); results in the targets' order."""
+    import copy
+    import multiprocessing
+    import pickle
+    from concurrent.futures import ProcessPoolExecutor
+
+    serial = copy.copy(model)
+    serial.n_jobs = None
+    # spawned, not forked: a fork of a kernel that has run torch can hang
+    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_start_refine_worker, initargs=(pickle.dumps(serial),))
+    try:
+        yield from pool.map(_refine_in_worker, zip(A, X))
+    except BaseException:
+        # interrupted (or a worker failed): return now, not after the queued queries
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
 
 
 class DDPGHER(_Learner):

@@ -198,6 +198,19 @@ def _block_indices(node_lists: np.ndarray):
     return rows.ravel(), cols.ravel()
 
 
+_CONSTRUCTOR_SETTINGS = ("tendon_stiffness", "pin_stiffness", "gravity", "force_tol", "max_iter",
+                         "strict", "linear_solver", "max_tension")
+
+
+def _simulator_from_settings(hand, material, settings):
+    """A Simulator with these settings and fresh solver state (copy, pickling)."""
+    sim = Simulator(hand, material, **{k: settings[k] for k in _CONSTRUCTOR_SETTINGS})
+    for name, value in settings.items():
+        if name not in _CONSTRUCTOR_SETTINGS:
+            setattr(sim, name, value)
+    return sim
+
+
 class Simulator:
     """Newton statics for a :class:`~foamlab.Hand`.
 
@@ -280,7 +293,8 @@ class Simulator:
     def copy(self) -> "Simulator":
         """A new Simulator with this one's hand and settings and none of its solver
         state (held factorisation, warm-start memory): for a second, independent user
-        of the same model, e.g. a learner that evaluates while it trains.
+        of the same model, e.g. a learner that evaluates while it trains. A pickled
+        Simulator (sent to a worker process) unpickles as such a copy.
 
         Example
         -------
@@ -289,14 +303,18 @@ class Simulator:
         >>> sim.copy().force_tol
         1e-06
         """
-        twin = Simulator(self.hand, self.material, tendon_stiffness=self.tendon_stiffness,
-                         pin_stiffness=self.pin_stiffness, gravity=self.gravity,
-                         force_tol=self.force_tol, max_iter=self.max_iter, strict=self.strict,
-                         linear_solver=self.linear_solver, max_tension=self.max_tension)
-        for name in ("newton_ratio", "chord_ratio", "max_quasi_steps", "lbfgs_memory",
-                     "line_refine", "stale_fallback", "soft_start_force"):
-            setattr(twin, name, getattr(self, name))
-        return twin
+        return _simulator_from_settings(self.hand, self.material, self._settings())
+
+    def __reduce__(self):
+        # what copy() keeps (hand and settings), not the solver state: the factor is a
+        # CHOLMOD object that does not pickle, and a worker process builds its own
+        return _simulator_from_settings, (self.hand, self.material, self._settings())
+
+    def _settings(self) -> dict:
+        names = ("tendon_stiffness", "pin_stiffness", "gravity", "force_tol", "max_iter", "strict",
+                 "linear_solver", "max_tension", "newton_ratio", "chord_ratio", "max_quasi_steps",
+                 "lbfgs_memory", "line_refine", "stale_fallback", "soft_start_force")
+        return {name: getattr(self, name) for name in names}
 
     # --------------------------------------------------------------- set-up
     def _setup(self):

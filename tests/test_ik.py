@@ -61,6 +61,16 @@ def test_seeded_refinement_is_a_method_of_its_own(sets):
     assert model.n_seeded_ == 40                   # all 40 training poses: fewer than it asks for
 
 
+def test_jobs_reach_the_refinement_and_its_row_says_how_many(sets):
+    hand, train, test = sets
+    sim = foamlab.Simulator(hand)
+    kw = dict(sizes=(40,), seeds=(0,), progress=None)
+    alone = ik.learning_curve(train, test.fingertips[:3], sim, ["refined", "nn"], **kw)
+    shared = ik.learning_curve(train, test.fingertips[:3], sim, ["refined", "nn"], jobs=2, **kw)
+    assert [r.get("jobs") for r in alone] == [1, None] and [r.get("jobs") for r in shared] == [2, None]
+    assert shared[0]["mean_mm"] == alone[0]["mean_mm"]         # the same answers in two processes
+
+
 def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
     """DDPG + HER's budgets are checkpoints of one run per seed, scored as they come;
     a rerun keeps the rows it has and trains only for the missing ones."""

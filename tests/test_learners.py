@@ -356,3 +356,25 @@ def test_ddpg_her_setup_options_reach_the_policy(finger_data):
     # the saved-run key names only the options that differ from the defaults
     assert "net_arch" in model._run_key(train.fingertips)["params"]
     assert "action" not in model._run_key(train.fingertips)["params"]
+
+
+def test_refining_in_two_processes_gives_the_same_bits(finger_data):
+    hand, train, test = finger_data
+    sim = foamlab.Simulator(hand)
+    refined = learners.SimulationRefined(sim).fit(train.fingertips, train.activations)
+    targets = test.fingertips[:4]
+    serial = refined.predict(targets)
+    serial_errors = refined.last_errors_.copy()
+    refined.set_params(n_jobs=2)
+    assert np.array_equal(refined.predict(targets), serial)
+    assert np.array_equal(refined.last_errors_, serial_errors)
+    assert refined.n_jobs == 2                      # predict leaves the parameter as it was
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True, "2"])
+def test_a_bad_n_jobs_is_refused_before_fitting(finger_data, bad):
+    hand, train, _ = finger_data
+    refined = learners.SimulationRefined(foamlab.Simulator(hand), n_jobs=bad)
+    with pytest.raises(ValueError, match="n_jobs must be"):
+        refined.fit(train.fingertips, train.activations)
+    assert not hasattr(refined, "base_")

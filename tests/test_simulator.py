@@ -550,3 +550,18 @@ def test_one_solve_can_start_softer_than_the_simulators_setting(four_finger):
     for bad in (0.0, -1.0, "100", np.nan, True):
         with pytest.raises(ValueError, match="soft_start_force"):
             sim.solve(a, soft_start_force=bad)
+
+
+def test_a_pickled_simulator_is_a_fresh_copy_with_the_same_settings(finger):
+    import pickle
+
+    sim = Simulator(finger, force_tol=2e-6, tendon_stiffness=3e4, max_tension=40.0)
+    sim.line_refine, sim.soft_start_force = False, 50.0
+    a = np.full(finger.n_tendons, 0.3)
+    before = sim.solve(a)                   # holds a factorisation, which does not pickle
+    twin = pickle.loads(pickle.dumps(sim))
+    assert (twin.force_tol, twin.tendon_stiffness, twin.line_refine, twin.soft_start_force) == \
+        (2e-6, 3e4, False, 50.0)
+    assert np.array_equal(twin.max_tension, sim.max_tension)
+    assert np.array_equal(twin.solve(a).x, sim.solve(a).x)          # a cold solve: the same bits
+    assert np.array_equal(sim.solve(a).x, before.x)
