@@ -323,8 +323,9 @@ class SimulationRefined(_Learner):
     answers are the same bits in any number of processes; with one, each process's
     reservoir grows with its own queries only (answers within the tolerance of each
     other), and this object's reservoir keeps only the poses solved in this process.
-    The processes start afresh for each ``predict`` (about a second): worth it for
-    batches of targets, not for one.
+    The processes start afresh for each ``predict`` (about 3 s on the anthropomorphic
+    hand: imports, the hand's set-up, the pickled learner): worth it for batches of
+    targets, not for one.
 
     Example
     -------

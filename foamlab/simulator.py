@@ -311,9 +311,8 @@ class Simulator:
         return _simulator_from_settings, (self.hand, self.material, self._settings())
 
     def _settings(self) -> dict:
-        names = ("tendon_stiffness", "pin_stiffness", "gravity", "force_tol", "max_iter", "strict",
-                 "linear_solver", "max_tension", "newton_ratio", "chord_ratio", "max_quasi_steps",
-                 "lbfgs_memory", "line_refine", "stale_fallback", "soft_start_force")
+        names = _CONSTRUCTOR_SETTINGS + ("newton_ratio", "chord_ratio", "max_quasi_steps", "lbfgs_memory",
+                                         "line_refine", "stale_fallback", "soft_start_force")
         return {name: getattr(self, name) for name in names}
 
     # --------------------------------------------------------------- set-up
