@@ -284,11 +284,12 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         if name == "mlp" and models is not None:
             _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
         model, fit_s = _fit(name, size, seed, train, simulator, models)
-        if jobs is not None and "n_jobs" in model.get_params():
+        parallel = "n_jobs" in model.get_params()
+        if parallel and jobs is not None:
             model.set_params(n_jobs=jobs)
         row = evaluate(model, simulator, test_targets, name)
         row.update(size=size, seed=seed, fit_s=fit_s)
-        if "n_jobs" in model.get_params():
+        if parallel:
             row["jobs"] = L._worker_count(model.n_jobs, len(test_targets))
         if hasattr(model, "n_simulations_"):
             row["samples"] = int(model.n_simulations_)

@@ -508,16 +508,13 @@ def _refine_in_worker(task):
 def _refine_in_processes(model, A, X, jobs):
     """Refine each (guess, target) pair in ``jobs`` spawned processes, one query per
     task (queries differ up to fivefold in time); results in the targets' order."""
-    import copy
     import multiprocessing
     import pickle
     from concurrent.futures import ProcessPoolExecutor
 
-    serial = copy.copy(model)
-    serial.n_jobs = None
     # spawned, not forked: a fork of a kernel that has run torch can hang
     pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_refine_worker, initargs=(pickle.dumps(serial),))
+                               initializer=_start_refine_worker, initargs=(pickle.dumps(model),))
     try:
         yield from pool.map(_refine_in_worker, zip(A, X))
     except BaseException:
