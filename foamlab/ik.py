@@ -24,6 +24,7 @@ import numpy as np
 
 from . import learners as L
 from .datasets import Dataset
+from .processes import spawned_map, worker_count
 from .warmstart import chain_order as _chain_order
 
 __all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand",
@@ -50,21 +51,66 @@ METHODS = {
 PAPER_METHODS = ("nn", "ridge", "mlp", "ddpg_her")
 
 
-def resimulated_errors(simulator, activations, targets):
+def resimulated_errors(simulator, activations, targets, n_jobs=None):
     """Mean fingertip distance (m) per target after solving each activation vector.
     Solves run in nearest-neighbour order with warm starts; an unconverged solve
-    counts as NaN (and is reported, never hidden)."""
+    counts as NaN (and is reported, never hidden).
+
+    ``n_jobs`` (scikit-learn's convention) shares the solves out to spawned processes:
+    the chain is cut into four pieces per process, each solved along its own chain from
+    a cold first pose, so the errors agree with one process's to the solver's
+    tolerance rather than to the bit (and are the same for the same ``n_jobs``).
+
+    >>> import foamlab
+    >>> hand = foamlab.hands.four_finger()
+    >>> sim = foamlab.Simulator(hand)
+    >>> a = np.array([[0.2] * hand.n_tendons])
+    >>> float(resimulated_errors(sim, a, sim.solve(a[0]).fingertips.reshape(1, -1))[0]) < 1e-9
+    True
+    """
     activations = np.asarray(activations, float)
     targets = np.asarray(targets, float)
+    order = np.asarray(_chain_order(activations), dtype=int)
+    jobs = worker_count(n_jobs, len(order))
+    errors = np.full(len(targets), np.nan)
+    if jobs == 1:
+        errors[order] = _resimulate_chain(simulator, activations[order], targets[order])
+        return errors
+    import pickle
+
+    pieces = np.array_split(order, min(len(order), 4 * jobs))
+    solved = spawned_map(_resimulate_in_worker, [(activations[p], targets[p]) for p in pieces], jobs,
+                         initializer=_start_resimulate_worker, initargs=(pickle.dumps(simulator),))
+    for piece, piece_errors in zip(pieces, solved):
+        errors[piece] = piece_errors
+    return errors
+
+
+def _resimulate_chain(simulator, activations, targets):
+    """Errors (m, NaN where unconverged) solving the rows in the order given, each
+    warm-started from the one before where that converged."""
     errors = np.full(len(targets), np.nan)
     prev = None
-    for i in _chain_order(activations):
-        res = simulator.solve(activations[i], x0=prev if prev is not None and prev.converged else None)
+    for i, (a, target) in enumerate(zip(activations, targets)):
+        res = simulator.solve(a, x0=prev if prev is not None and prev.converged else None)
         if res.converged:
-            d = (res.fingertips.ravel() - targets[i]).reshape(-1, 3)
-            errors[i] = np.linalg.norm(d, axis=1).mean()
+            errors[i] = np.linalg.norm((res.fingertips.ravel() - target).reshape(-1, 3), axis=1).mean()
         prev = res
     return errors
+
+
+_WORKER_SIMULATOR = None
+
+
+def _start_resimulate_worker(simulator_bytes):
+    import pickle
+
+    global _WORKER_SIMULATOR
+    _WORKER_SIMULATOR = pickle.loads(simulator_bytes)
+
+
+def _resimulate_in_worker(task):
+    return _resimulate_chain(_WORKER_SIMULATOR, *task)
 
 
 def _check_same_hand(learner, simulator, targets):
@@ -88,10 +134,12 @@ def _check_same_hand(learner, simulator, targets):
                          f"on a simulator of the hand its training data was made with")
 
 
-def evaluate(learner, simulator, targets, name=None):
+def evaluate(learner, simulator, targets, name=None, n_jobs=None):
     """Score a fitted learner on targets: dict with mean/median/p95 error (mm),
     mean error (cm), query time (ms) and the count of unconverged re-simulations.
-    Refuses a learner fitted for another hand than the simulator's."""
+    Refuses a learner fitted for another hand than the simulator's. ``n_jobs``
+    processes re-simulate the predictions (:func:`resimulated_errors`); the query
+    time is the learner's own ``predict``, whatever its processes."""
     _check_same_hand(learner, simulator, targets)
     t0 = time.perf_counter()
     pred = learner.predict(targets)
@@ -100,7 +148,7 @@ def evaluate(learner, simulator, targets, name=None):
                          f"has {simulator.hand.n_tendons} tendons: learner and simulator are of "
                          f"different hands")
     query_ms = (time.perf_counter() - t0) / len(targets) * 1e3
-    e = resimulated_errors(simulator, pred, targets)
+    e = resimulated_errors(simulator, pred, targets, n_jobs=n_jobs)
     ok = e[np.isfinite(e)]
     return {"method": name or type(learner).__name__, "n_targets": int(len(targets)),
             "mean_mm": float(ok.mean() * 1e3), "median_mm": float(np.median(ok) * 1e3),
@@ -251,9 +299,10 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     ``on_row(rows)`` is called after each new row (to save it at once); ``models``
     is a folder where fitted models are stored and reused; ``sizes_for`` maps a
     method to its own sizes (e.g. fewer for DDPG + HER, whose samples are solves);
-    ``jobs`` processes refine the targets at once for the learners that can (the
-    simulation-refined ones, :class:`foamlab.learners.SimulationRefined`'s
-    ``n_jobs``; their rows say how many in ``jobs``).
+    ``jobs`` processes re-simulate every learner's predictions, and refine the
+    targets at once for the learners that can (the simulation-refined ones,
+    :class:`foamlab.learners.SimulationRefined`'s ``n_jobs``; their rows say how many
+    in ``jobs``).
 
     Example
     -------
@@ -287,10 +336,10 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         parallel = "n_jobs" in model.get_params()
         if parallel and jobs is not None:
             model.set_params(n_jobs=jobs)
-        row = evaluate(model, simulator, test_targets, name)
+        row = evaluate(model, simulator, test_targets, name, n_jobs=jobs)
         row.update(size=size, seed=seed, fit_s=fit_s)
         if parallel:
-            row["jobs"] = L._worker_count(model.n_jobs, len(test_targets))
+            row["jobs"] = worker_count(model.n_jobs, len(test_targets))
         if hasattr(model, "n_simulations_"):
             row["samples"] = int(model.n_simulations_)
         _add_row(row, rows, have, on_row, progress)
@@ -348,8 +397,6 @@ def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=p
     """Fit and store the storable learners (no evaluation) for every size and seed,
     ``jobs`` at a time in separate processes: the slow part of a large comparison
     (the MLP's 300 epochs) spread over the cores. :func:`compare` then reuses them."""
-    from concurrent.futures import ProcessPoolExecutor
-
     models = open_model_store(models, train)
     runs = [r for r in _runs(methods, sizes, seeds) if r[0] in PICKLABLE]
     for name, size, _ in runs:
@@ -365,11 +412,9 @@ def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=p
         for t in order:
             progress and progress(f"fitted {_fit_stored(train, t, tasks[t], models)}")
         return len(todo)
-    with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
-        futures = [pool.submit(_fit_stored, train, t, tasks[t], models) for t in order]
-        for fut in futures:
-            done = fut.result()
-            progress and progress(f"fitted {done}")
+    for done in spawned_map(_fit_stored_task, [(train, t, tasks[t], models) for t in order], jobs,
+                            initializer=_one_thread):
+        progress and progress(f"fitted {done}")
     return len(todo)
 
 
@@ -377,6 +422,10 @@ def _one_thread():
     import torch
 
     torch.set_num_threads(1)
+
+
+def _fit_stored_task(args):
+    return _fit_stored(*args)
 
 
 def _fit_stored(train, task, seeds, models):

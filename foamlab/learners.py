@@ -19,6 +19,8 @@ from __future__ import annotations
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 
+from .processes import spawned_map, worker_count
+
 __all__ = ["fit_mlps", "NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined", "DDPGHER"]
 
 
@@ -366,7 +368,7 @@ class SimulationRefined(_Learner):
             raise ValueError(f"soft_start_force must be a force > 0 (N) or None, got {self.soft_start_force!r}")
         if not (np.isfinite(self.damping_floor) and self.damping_floor >= 0):
             raise ValueError(f"damping_floor must be a number >= 0, got {self.damping_floor!r}")
-        _worker_count(self.n_jobs, 1)   # checked here too: a wrong n_jobs costs no fitting
+        worker_count(self.n_jobs, 1)   # checked here too: a wrong n_jobs costs no fitting
         warm = bool(self.seed_poses) if self.warm_start is None else bool(self.warm_start)
         reservoir = Reservoir(self.reservoir_size, *tendon_groups(self.simulator)) if warm else None
         if self.seed_poses and self.seed_poses > reservoir.size:
@@ -392,7 +394,7 @@ class SimulationRefined(_Learner):
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)
         A = self._clip(self.base_.predict(X))
-        jobs = _worker_count(self.n_jobs, len(X))
+        jobs = worker_count(self.n_jobs, len(X))
         if jobs > 1:
             refined = _refine_in_processes(self, A, X, jobs)
         else:
@@ -475,28 +477,13 @@ class SimulationRefined(_Learner):
         return a, float(np.linalg.norm(r.reshape(-1, 3), axis=1).mean())
 
 
-def _worker_count(n_jobs, n_tasks) -> int:
-    import os
-
-    if n_jobs is None:
-        return 1
-    if isinstance(n_jobs, bool) or not isinstance(n_jobs, (int, np.integer)) or n_jobs == 0 or n_jobs < -1:
-        raise ValueError(f"n_jobs must be None, -1 (one process per CPU) or a whole number >= 1, "
-                         f"got {n_jobs!r}")
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return max(1, min(int(n_jobs) if n_jobs > 0 else cpus, n_tasks))
-
-
 _WORKER_MODEL = None
 
 
 def _start_refine_worker(model_bytes):
     import pickle
 
-    from threadpoolctl import threadpool_limits
-
     global _WORKER_MODEL
-    threadpool_limits(1)          # one core per process: the processes are the parallelism
     _WORKER_MODEL = pickle.loads(model_bytes)
 
 
@@ -508,20 +495,10 @@ def _refine_in_worker(task):
 def _refine_in_processes(model, A, X, jobs):
     """Refine each (guess, target) pair in ``jobs`` spawned processes, one query per
     task (queries differ up to fivefold in time); results in the targets' order."""
-    import multiprocessing
     import pickle
-    from concurrent.futures import ProcessPoolExecutor
 
-    # spawned, not forked: a fork of a kernel that has run torch can hang
-    pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_refine_worker, initargs=(pickle.dumps(model),))
-    try:
-        yield from pool.map(_refine_in_worker, zip(A, X))
-    except BaseException:
-        # interrupted (or a worker failed): return now, not after the queued queries
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
+    return spawned_map(_refine_in_worker, zip(A, X), jobs,
+                       initializer=_start_refine_worker, initargs=(pickle.dumps(model),))
 
 
 class DDPGHER(_Learner):

@@ -68,7 +68,20 @@ def test_jobs_reach_the_refinement_and_its_row_says_how_many(sets):
     alone = ik.learning_curve(train, test.fingertips[:3], sim, ["refined", "nn"], **kw)
     shared = ik.learning_curve(train, test.fingertips[:3], sim, ["refined", "nn"], jobs=2, **kw)
     assert [r.get("jobs") for r in alone] == [1, None] and [r.get("jobs") for r in shared] == [2, None]
-    assert shared[0]["mean_mm"] == alone[0]["mean_mm"]         # the same answers in two processes
+    # the same refined answers, re-simulated along other chains: equal to the solver's tolerance
+    assert shared[0]["mean_mm"] == pytest.approx(alone[0]["mean_mm"], rel=1e-6, abs=1e-6)
+
+
+def test_resimulation_in_processes_agrees_with_one_process(sets):
+    hand, train, test = sets
+    sim = foamlab.Simulator(hand)
+    guesses = learners.NearestNeighbor().fit(train.fingertips, train.activations).predict(test.fingertips)
+    alone = ik.resimulated_errors(sim, guesses, test.fingertips)
+    shared = ik.resimulated_errors(sim, guesses, test.fingertips, n_jobs=2)
+    assert alone.min() > 1e-4                      # real errors (> 0.1 mm) to agree on
+    np.testing.assert_allclose(shared, alone, rtol=0, atol=1e-8)
+    with pytest.raises(ValueError, match="n_jobs"):
+        ik.resimulated_errors(sim, guesses, test.fingertips, n_jobs=0)
 
 
 def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
