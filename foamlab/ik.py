@@ -27,7 +27,7 @@ from .datasets import Dataset
 from .processes import spawned_map, worker_count
 from .warmstart import chain_order as _chain_order
 
-__all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand",
+__all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand", "policy_path",
            "merge", "summary_table", "format_summary", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
@@ -290,7 +290,7 @@ PICKLABLE = ("nn", "ridge", "mlp", "local_linear")
 
 def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridge"),
                    sizes=(100, 300, 1000), seeds=(0, 1, 2), progress=print, done=(),
-                   on_row=None, models=None, sizes_for=None, jobs=None):
+                   on_row=None, models=None, sizes_for=None, jobs=None, policies=None):
     """Rows of :func:`evaluate` results for each method, training size and (for the
     stochastic methods) seed. Training sets are the first ``size`` converged poses
     of ``train``, so each is contained in the next (as in the paper).
@@ -302,7 +302,8 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     ``jobs`` processes re-simulate every learner's predictions, and refine the
     targets at once for the learners that can (the simulation-refined ones,
     :class:`foamlab.learners.SimulationRefined`'s ``n_jobs``; their rows say how many
-    in ``jobs``).
+    in ``jobs``); ``policies``: a folder of trained DDPG + HER policies to score
+    instead of training them (:func:`policy_path`; the model store's are used too).
 
     Example
     -------
@@ -316,6 +317,8 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
     >>> [r["size"] for r in rows]
     [10, 30]
     """
+    if policies is not None and not Path(policies).is_dir():
+        raise FileNotFoundError(f"no folder of DDPG + HER policies at {policies}")
     rows = list(done)
     have = {_row_key(r) for r in rows}
     runs = list(_runs(methods, sizes, seeds, sizes_for))
@@ -328,7 +331,7 @@ def learning_curve(train: Dataset, test_targets, simulator, methods=("nn", "ridg
         if name == "ddpg_her":
             _ddpg_curve(train, test_targets, simulator, seed,
                         [r[1] for r in runs if r[0] == name and r[2] == seed],
-                        rows, have, on_row, progress, models)
+                        rows, have, on_row, progress, models, policies)
             continue
         if name == "mlp" and models is not None:
             _prefit_mlps(size, [r[2] for r in runs if r[:2] == (name, size)], train, models)
@@ -356,41 +359,80 @@ def _add_row(row, rows, have, on_row, progress):
                  f"p95 {row['p95_mm']:.2f} mm, {row['query_ms']:.2f} ms/query")
 
 
+def policy_path(folder, steps, seed):
+    """Where a DDPG + HER policy trained for ``steps`` environment steps with ``seed``
+    is kept in a model store or a policy folder (:meth:`DDPGHER.save_policy` files)."""
+    return Path(folder) / f"ddpg_her_n{int(steps)}_seed{int(seed)}.npz"
+
+
 def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_row, progress,
-                models=None):
+                models=None, policies=None):
     """DDPG + HER's learning curve from one run per seed: training pauses at each
     budget of environment steps, is scored there, and goes on (one run per budget
     would cost 144,400 steps for the curve to 100,000, not 100,000). Goals come from
     the first poses of the training set (as many as the largest budget, or all).
     Rows are saved as they come, and with a model store the run's state too
     (``models/ddpg_her-seed<K>``), so a rerun goes on from the last budget scored
-    instead of from step 0. Budgets with a row are not scored again."""
+    instead of from step 0, and the policy at each budget (:func:`policy_path`).
+    Budgets with a row are not scored again; a budget whose policy is in ``policies``
+    or the model store is scored with it, untrained (a policy of other goals,
+    parameters, hand or physics is refused), and training runs only as far as the
+    budgets left need."""
     budgets = sorted(set(budgets))
     make, _ = METHODS["ddpg_her"]
     model = make(simulator, seed, budgets[-1])
-    model.checkpoints = tuple(budgets)
     if models is not None:
         model.save_dir = Path(models) / f"ddpg_her-seed{seed}"
     idx = np.nonzero(train.converged)[0][:budgets[-1]]
     clock = {"t0": time.perf_counter(), "paused": 0.0}
     fit_s = {r["size"]: r["fit_s"] for r in rows if r["method"] == "ddpg_her" and r["seed"] == seed}
 
-    def score(steps, learner):
-        if ("ddpg_her", steps, seed) in have:
-            return
+    def add_row(steps, learner, trained_s):
         t = time.perf_counter()
         row = evaluate(learner, simulator, test_targets, "ddpg_her")
-        # training time to this budget: a resumed run adds the time to the budget it resumed at
-        row.update(size=steps, seed=seed, samples=int(learner.n_simulations_),
-                   fit_s=fit_s.get(learner.resumed_from_, 0.0) + t - clock["t0"] - clock["paused"])
+        row.update(size=steps, seed=seed, samples=int(learner.n_simulations_), fit_s=trained_s)
         _add_row(row, rows, have, on_row, progress)
+        return time.perf_counter() - t
+
+    goals = train.fingertips[idx]
+    for steps in budgets:
+        stored = _stored_policy(steps, seed, (policies, models))
+        if ("ddpg_her", steps, seed) not in have and stored is not None:
+            learner = L.DDPGHER.load_policy(stored, simulator)
+            if learner.run_key_ != model._run_key(goals):
+                raise ValueError(f"the policy {stored} was trained with other goals or parameters than "
+                                 f"this comparison's DDPG + HER (seed {seed}); move it out of the way")
+            progress and progress(f"ddpg_her {steps} steps, seed {seed}: scoring the policy in {stored}")
+            add_row(steps, learner, learner.notes_.get("fit_s", float("nan")))
+    left = [b for b in budgets if ("ddpg_her", b, seed) not in have]
+    if not left:
+        return
+    if policies is not None and progress:
+        progress(f"ddpg_her seed {seed}: no policy in {policies} for {left} steps: training")
+    model.total_timesteps, model.checkpoints = left[-1], tuple(b for b in budgets if b <= left[-1])
+
+    def score(steps, learner):
+        # training time to this budget: a resumed run adds the time to the budget it resumed at
+        trained_s = fit_s.get(learner.resumed_from_, 0.0) + time.perf_counter() - clock["t0"] - clock["paused"]
+        t = time.perf_counter()
+        if models is not None:
+            learner.save_policy(policy_path(models, steps, seed), fit_s=trained_s)
+        if ("ddpg_her", steps, seed) not in have:
+            add_row(steps, learner, trained_s)
         clock["paused"] += time.perf_counter() - t
 
-    model.fit(train.fingertips[idx], train.activations[idx], on_checkpoint=score)
+    model.fit(goals, train.activations[idx], on_checkpoint=score)
     left = [b for b in budgets if ("ddpg_her", b, seed) not in have]
     if left:
         raise RuntimeError(f"DDPG + HER seed {seed}: budgets {left} have no row, but the run saved in "
                            f"{model.save_dir} is already past them; delete that folder to train them again")
+
+
+def _stored_policy(steps, seed, folders):
+    for folder in folders:
+        if folder is not None and policy_path(folder, steps, seed).is_file():
+            return policy_path(folder, steps, seed)
+    return None
 
 
 def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=print):
@@ -532,7 +574,8 @@ def _targets(test: Dataset, n_targets=None):
 
 
 def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets=None,
-            hand=None, models=None, sizes_for=None, progress=print, first_seed=0, jobs=None):
+            hand=None, models=None, sizes_for=None, progress=print, first_seed=0, jobs=None,
+            policies=None):
     """Learning curves by re-simulation, written to ``out_dir`` after every row.
 
     The predictions are re-simulated on the hand the datasets were made with: the
@@ -543,8 +586,8 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
     Rerun with the same arguments to resume: rows in ``out_dir/results.json`` are
     kept and fitted models in ``models`` (default ``out_dir/models``) reused. Seeds
     are ``first_seed`` ... ``first_seed + n_seeds - 1``: separate processes can run
-    different seeds into different folders, and :func:`merge` joins them. ``jobs``:
-    see :func:`learning_curve`.
+    different seeds into different folders, and :func:`merge` joins them. ``jobs``
+    and ``policies``: see :func:`learning_curve`.
     """
     from .simulator import Simulator
 
@@ -578,7 +621,7 @@ def compare(train_path, test_path, out_dir, methods, sizes, n_seeds=3, n_targets
     rows = learning_curve(train, targets, sim, methods, sizes, tuple(range(first_seed, first_seed + n_seeds)),
                           progress=progress, done=done,
                           on_row=lambda rows: write_results(rows, out, meta),
-                          models=models, sizes_for=sizes_for, jobs=jobs)
+                          models=models, sizes_for=sizes_for, jobs=jobs, policies=policies)
     write_results(rows, out, meta)
     return rows
 
@@ -721,6 +764,9 @@ def main(argv=None):
     c.add_argument("--jobs", type=int, default=None,
                    help="processes refining the targets at once, for the simulation-refined methods "
                         "(-1: one per CPU); the others run in this process")
+    c.add_argument("--ddpg-policies", default=None,
+                   help="folder of trained DDPG + HER policies (ddpg_her_n<STEPS>_seed<K>.npz, e.g. "
+                        "data/policies/anthropomorphic) to score instead of training them")
     f.add_argument("--models", required=True, help="folder for the fitted models")
     f.add_argument("--jobs", type=int, default=1, help="processes fitting at once")
     args = parser.parse_args(argv)
@@ -740,7 +786,7 @@ def main(argv=None):
         rows = ik.compare(args.train, args.test, args.out, methods, sizes, args.seeds,
                           args.targets, hand=args.hand, models=args.models,
                           sizes_for={"ddpg_her": _ints(args.ddpg_sizes)}, first_seed=args.first_seed,
-                          jobs=args.jobs)
+                          jobs=args.jobs, policies=args.ddpg_policies)
     except (ValueError, FileNotFoundError) as err:
         parser.error(str(err))            # a clear message and exit status 2, no traceback
     print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")

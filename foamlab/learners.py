@@ -591,7 +591,8 @@ class DDPGHER(_Learner):
         self.env_ = self._env(self.simulator, goal_pool=X if self.training_goals else None)
         self.simulator.forget()
         self.n_features_in_ = X.shape[1]
-        key = self._run_key(X) if self.save_dir is not None else None
+        self.run_key_ = self._run_key(X)
+        key = self.run_key_ if self.save_dir is not None else None
         resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[-1])
         if resumed is None:
             n_t = self.env_.action_space.shape[0]
@@ -613,7 +614,7 @@ class DDPGHER(_Learner):
                 # continuing learn() calls (no reset of counters, env or noise) add up to one run
                 self.model_.learn(total_timesteps=stop - done, reset_num_timesteps=done == 0)
                 done = stop
-            self.n_simulations_ = self.env_.n_simulations
+            self.n_simulations_, self.steps_ = self.env_.n_simulations, stop
             self._rollout_env = None        # predictions at a checkpoint owe nothing to earlier ones
             if on_checkpoint is not None:
                 on_checkpoint(stop, self)
@@ -635,11 +636,70 @@ class DDPGHER(_Learner):
                   and not (k in later and v == later[k])}
         goal_digest = hashlib.sha1(np.ascontiguousarray(goals).tobytes()).hexdigest() \
             if self.training_goals else None
+        return {"params": params, "hand": self.simulator.hand.digest(), "simulator": self._physics(),
+                "goals": goal_digest}
+
+    def _physics(self):
         sim = self.simulator
-        physics = {"material": repr(sim.material), "force_tol": sim.force_tol,
-                   "tendon_stiffness": np.asarray(sim.tendon_stiffness, float).tolist(),
-                   "pin_stiffness": float(sim.pin_stiffness), "gravity": np.asarray(sim.gravity).tolist()}
-        return {"params": params, "hand": sim.hand.digest(), "simulator": physics, "goals": goal_digest}
+        return {"material": repr(sim.material), "force_tol": sim.force_tol,
+                "tendon_stiffness": np.asarray(sim.tendon_stiffness, float).tolist(),
+                "pin_stiffness": float(sim.pin_stiffness), "gravity": np.asarray(sim.gravity).tolist()}
+
+    def save_policy(self, path, **notes):
+        """Save the policy as trained so far (its actor network, a few hundred kB) with
+        what it was trained with, so that :meth:`load_policy` can predict with it again
+        without training; ``notes`` (JSON-able) are kept beside, e.g. the training time.
+
+        Example
+        -------
+        >>> import foamlab, tempfile, pathlib
+        >>> from foamlab.datasets import generate
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> train = generate(sim.hand, 10, seed=0, progress=False)
+        >>> model = DDPGHER(sim, total_timesteps=20, learning_starts=10, batch_size=8)
+        >>> model = model.fit(train.fingertips, train.activations)
+        >>> path = model.save_policy(pathlib.Path(tempfile.mkdtemp()) / "policy.npz", fit_s=1.0)
+        >>> again = DDPGHER.load_policy(path, foamlab.Simulator(foamlab.hands.four_finger()))
+        >>> bool(np.allclose(again.predict(train.fingertips[:2]), model.predict(train.fingertips[:2])))
+        True
+        """
+        from .rl import save_policy
+
+        if not hasattr(self, "model_"):
+            raise ValueError("DDPGHER is not fitted yet: call fit(fingertips, activations)")
+        params = {k: v for k, v in self.get_params().items() if k not in ("simulator", "save_dir")}
+        params["checkpoints"] = [int(c) for c in params["checkpoints"]]
+        if params["net_arch"] is not None:
+            params["net_arch"] = [int(n) for n in params["net_arch"]]
+        header = {"params": params, "steps": int(self.steps_), "n_simulations": int(self.n_simulations_),
+                  "n_features_in": int(self.n_features_in_), "run": self.run_key_, "notes": notes}
+        return save_policy(self.model_.actor, path, header)
+
+    @classmethod
+    def load_policy(cls, path, simulator):
+        """A DDPGHER that predicts with the policy saved by :meth:`save_policy`, on
+        ``simulator`` (of the hand and physics it was trained on, else refused).
+        ``steps_`` says how many environment steps it was trained for, ``notes_``
+        what was noted beside it. See :meth:`save_policy` for an example."""
+        from .rl import policy_on, read_policy
+
+        header, weights = read_policy(path)
+        params = dict(header["params"])
+        params["checkpoints"] = tuple(params["checkpoints"])
+        learner = cls(simulator, **params)
+        run = header["run"]
+        if run["hand"] != simulator.hand.digest():
+            raise ValueError(f"{path} is a policy for another hand (digest {run['hand']}), "
+                             f"not for this one (digest {simulator.hand.digest()}, {simulator.hand.metadata.get('name', 'unnamed')})")
+        if run["simulator"] != learner._physics():
+            raise ValueError(f"{path} was trained on a simulator with other physics {run['simulator']}, "
+                             f"not this one's {learner._physics()}")
+        learner.env_ = learner._env(simulator)
+        learner.model_ = policy_on(learner.env_, weights, params["net_arch"])
+        learner.n_features_in_, learner.n_simulations_ = header["n_features_in"], header["n_simulations"]
+        learner.steps_, learner.run_key_, learner.notes_ = header["steps"], run, header["notes"]
+        learner.resumed_from_, learner._rollout_env = header["steps"], None
+        return learner
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)

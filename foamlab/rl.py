@@ -24,7 +24,8 @@ from gymnasium import spaces
 
 from .warmstart import Reservoir, solve_warm, tendon_groups
 
-__all__ = ["FoamHandGoalEnv", "save_training", "load_training", "GOAL_UNITS", "ACTIONS"]
+__all__ = ["FoamHandGoalEnv", "save_training", "load_training", "save_policy", "read_policy", "policy_on",
+           "GOAL_UNITS", "ACTIONS"]
 
 #: goal coordinates: absolute metres (the paper leaves this open), or centimetres from
 #: the rest pose (the observation's scaling)
@@ -343,3 +344,65 @@ def load_training(folder, env, key, max_steps):
             torch.cuda.set_rng_state_all(rngs["cuda"])
         return model, steps
     return None
+
+
+# ------------------------------------------------------------ trained policies
+POLICY_FORMAT = "foamlab-ddpg-her-policy"
+
+
+def save_policy(actor, path, header):
+    """Save a trained DDPG actor (the network ``predict`` acts with: a few hundred
+    kB, where a training state takes ~300 MB) and ``header`` (a JSON-able dict: what
+    it was trained with) to an ``.npz`` file, written whole or not at all.
+
+    Example
+    -------
+    See :meth:`foamlab.learners.DDPGHER.save_policy`, which calls this.
+    """
+    import json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"actor/{k}": v.detach().cpu().numpy() for k, v in actor.state_dict().items()}
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "wb") as f:
+        np.savez_compressed(f, header=np.array(json.dumps({"format": POLICY_FORMAT, "version": 1, **header})),
+                            **arrays)
+    partial.replace(path)
+    return path
+
+
+def read_policy(path):
+    """``(header, actor_weights)`` of a file written by :func:`save_policy`; a file
+    that is not one is refused with the reason."""
+    import json
+
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no DDPG + HER policy file at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(str(z["header"]))
+            weights = {k[len("actor/"):]: torch.from_numpy(z[k]) for k in z.files if k.startswith("actor/")}
+    except (KeyError, ValueError, OSError) as err:
+        raise ValueError(f"{path} is not a DDPG + HER policy file ({err})") from None
+    if header.get("format") != POLICY_FORMAT:
+        raise ValueError(f"{path} is not a DDPG + HER policy file (format {header.get('format')!r})")
+    return header, weights
+
+
+def policy_on(env, weights, net_arch=None):
+    """stable-baselines3's DDPG policy for ``env`` with the actor ``weights`` of
+    :func:`read_policy` (the critics stay untrained: acting needs only the actor)."""
+    from stable_baselines3.td3.policies import MultiInputPolicy
+
+    policy = MultiInputPolicy(env.observation_space, env.action_space, lambda _: 0.0,
+                              net_arch=None if net_arch is None else [int(n) for n in net_arch], n_critics=1)
+    try:
+        policy.actor.load_state_dict(weights)
+    except RuntimeError as err:
+        raise ValueError(f"the policy's actor does not fit this hand's environment: {err}") from None
+    policy.set_training_mode(False)
+    return policy

@@ -103,6 +103,42 @@ def test_ddpg_curve_is_one_run_per_seed(sets, monkeypatch):
     assert fits == [24, 24, 24] and again[:3] == rows[:3] and len(again) == 4
 
 
+def test_ddpg_curve_scores_stored_policies_without_training(sets, tmp_path, monkeypatch):
+    """The model store keeps the policy of each budget; a folder of them is scored
+    untrained with the rows and training times of the run that made them, and only
+    budgets without a policy are trained. Policies of other goals are refused."""
+    import shutil
+
+    hand, train, test = sets
+    sim = foamlab.Simulator(hand)
+    store = ik.open_model_store(tmp_path / "models", train)
+    kw = dict(sizes=(), seeds=(0,), progress=None)
+    args = (train, test.fingertips[:2], sim, ["ddpg_her"])
+    rows = ik.learning_curve(*args, models=store, sizes_for={"ddpg_her": [12, 24]}, **kw)
+    shipped = tmp_path / "policies"
+    shipped.mkdir()
+    for steps in (12, 24):
+        shutil.copy(ik.policy_path(store, steps, 0), shipped)
+    fits = []
+    real_fit = learners.DDPGHER.fit
+    monkeypatch.setattr(learners.DDPGHER, "fit",
+                        lambda self, *a, **k: fits.append(self.total_timesteps) or real_fit(self, *a, **k))
+    scored = ik.learning_curve(*args, policies=shipped, sizes_for={"ddpg_her": [12, 24]}, **kw)
+    assert fits == []
+    for new, old in zip(scored, rows):
+        for k in ("size", "seed", "samples", "fit_s"):
+            assert new[k] == old[k], k
+        assert abs(new["mean_mm"] - old["mean_mm"]) < 1e-6
+    ik.policy_path(shipped, 12, 0).unlink()
+    mixed = ik.learning_curve(*args, policies=shipped, sizes_for={"ddpg_her": [12, 24]}, **kw)
+    assert fits == [12] and [r["size"] for r in mixed] == [24, 12]
+    with pytest.raises(ValueError, match="other goals"):
+        ik.learning_curve(train.head(20), *args[1:], policies=shipped,
+                          sizes_for={"ddpg_her": [24]}, **kw)
+    with pytest.raises(FileNotFoundError, match="no folder"):
+        ik.learning_curve(*args, policies=tmp_path / "typo", sizes_for={"ddpg_her": [24]}, **kw)
+
+
 def test_ddpg_budgets_are_steps_not_poses(sets):
     """A step budget larger than the training set is a longer run over the same goals,
     not a training size that does not exist."""
@@ -115,7 +151,8 @@ def test_ddpg_budgets_are_steps_not_poses(sets):
 def test_ddpg_curve_goes_on_from_the_saved_run_after_an_interruption(sets, tmp_path, monkeypatch):
     """With a model store, an interrupted DDPG + HER curve continues from the state
     saved at the last budget scored, and scores the next budget exactly as the
-    uninterrupted run did."""
+    uninterrupted run did; a lost row below the saved state is trained again by a run
+    of its own length, which scores as the first did."""
     hand, train, test = sets
     fitted = []
     real_fit = learners.DDPGHER.fit
@@ -135,13 +172,22 @@ def test_ddpg_curve_goes_on_from_the_saved_run_after_an_interruption(sets, tmp_p
     with pytest.raises(KeyboardInterrupt):
         ik.learning_curve(*args, on_row=interrupt_at_second_row, **kw)
     assert [p.name for p in (store / "ddpg_her-seed0").iterdir()] == ["step-000000012"]
+    assert ik.policy_path(store, 24, 0).exists()      # saved before the row: it would be scored
+    for policy in store.glob("ddpg_her_n*_seed0.npz"):
+        policy.unlink()                               # here the training state alone goes on
     again = ik.learning_curve(*args, done=seen[:1], **kw)
     assert [r["size"] for r in again] == [12, 24] and fitted[-1].resumed_from_ == 12
     for k in ("mean_mm", "median_mm", "p95_mm", "samples"):
         assert again[1][k] == seen[1][k], k
     assert again[1]["fit_s"] > again[0]["fit_s"]         # counts the training before the stop
-    with pytest.raises(RuntimeError, match="delete that folder"):   # row 12 lost, run past it
-        ik.learning_curve(*args, done=again[1:], **kw)
+    for policy in store.glob("ddpg_her_n*_seed0.npz"):
+        policy.unlink()
+    with pytest.raises(RuntimeError, match="delete that folder"):   # both rows lost, run resumed past 12
+        ik.learning_curve(*args, **kw)
+    redone = ik.learning_curve(*args, done=again[1:], **kw)         # a run of 12 steps alone
+    assert fitted[-1].resumed_from_ == 0 and redone[-1]["size"] == 12
+    for k in ("mean_mm", "median_mm", "p95_mm", "samples"):
+        assert redone[-1][k] == seen[0][k], k
 
 
 def test_compare_refuses_a_dataset_whose_activations_mean_other_contractions(tmp_path, monkeypatch):

@@ -6,6 +6,8 @@ import foamlab
 from foamlab import learners
 from foamlab.datasets import generate
 
+from conftest import make_finger
+
 
 @pytest.fixture(scope="module")
 def finger_data(finger):
@@ -280,6 +282,37 @@ def test_ddpg_her_continues_a_saved_run_weight_for_weight(finger_data, tmp_path)
         assert sorted(p.name for p in folder.iterdir()) == ["step-000000060"]   # the latest kept
     with pytest.raises(ValueError, match="another run"):
         fit(learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=90, save_dir=folder, **{**kw, "seed": 4}))
+
+
+def test_a_saved_ddpg_her_policy_predicts_as_the_trained_learner(finger_data, tmp_path):
+    """A policy file (the actor alone) loaded on a new simulator acts as the learner
+    that saved it; files of another hand, other physics or of no policy are refused."""
+    import torch
+
+    hand, train, test = finger_data
+    model = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=40, learning_starts=20,
+                             batch_size=16, seed=5).fit(train.fingertips, train.activations)
+    path = model.save_policy(tmp_path / "policy.npz", fit_s=12.5)
+    assert path.stat().st_size < 1e6
+    again = learners.DDPGHER.load_policy(path, foamlab.Simulator(hand))
+    assert (again.steps_, again.n_simulations_, again.notes_) == (40, model.n_simulations_, {"fit_s": 12.5})
+    assert again.get_params()["seed"] == 5 and again.run_key_ == model.run_key_
+    for k, v in model.model_.actor.state_dict().items():
+        assert torch.equal(v, again.model_.actor.state_dict()[k]), k
+    np.testing.assert_allclose(again.predict(test.fingertips[:4]), model.predict(test.fingertips[:4]),
+                               rtol=0, atol=1e-9)
+    other = make_finger(size=(0.016, 0.016, 0.07))
+    with pytest.raises(ValueError, match="another hand"):
+        learners.DDPGHER.load_policy(path, foamlab.Simulator(other))
+    with pytest.raises(ValueError, match="other physics"):
+        learners.DDPGHER.load_policy(path, foamlab.Simulator(hand, force_tol=1e-3))
+    np.savez(tmp_path / "weights.npz", w=np.zeros(3))
+    with pytest.raises(ValueError, match="not a DDPG"):
+        learners.DDPGHER.load_policy(tmp_path / "weights.npz", foamlab.Simulator(hand))
+    with pytest.raises(FileNotFoundError, match="no DDPG"):
+        learners.DDPGHER.load_policy(tmp_path / "none.npz", foamlab.Simulator(hand))
+    with pytest.raises(ValueError, match="not fitted"):
+        learners.DDPGHER(foamlab.Simulator(hand)).save_policy(tmp_path / "unfitted.npz")
 
 
 def test_mlps_trained_jointly_match_mlps_trained_alone():
