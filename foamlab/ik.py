@@ -76,11 +76,9 @@ def resimulated_errors(simulator, activations, targets, n_jobs=None):
     if jobs == 1:
         errors[order] = _resimulate_chain(simulator, activations[order], targets[order])
         return errors
-    import pickle
-
     pieces = np.array_split(order, min(len(order), 4 * jobs))
     solved = spawned_map(_resimulate_in_worker, [(activations[p], targets[p]) for p in pieces], jobs,
-                         initializer=_start_resimulate_worker, initargs=(pickle.dumps(simulator),))
+                         shared=simulator)
     for piece, piece_errors in zip(pieces, solved):
         errors[piece] = piece_errors
     return errors
@@ -99,18 +97,8 @@ def _resimulate_chain(simulator, activations, targets):
     return errors
 
 
-_WORKER_SIMULATOR = None
-
-
-def _start_resimulate_worker(simulator_bytes):
-    import pickle
-
-    global _WORKER_SIMULATOR
-    _WORKER_SIMULATOR = pickle.loads(simulator_bytes)
-
-
-def _resimulate_in_worker(task):
-    return _resimulate_chain(_WORKER_SIMULATOR, *task)
+def _resimulate_in_worker(simulator, task):
+    return _resimulate_chain(simulator, *task)
 
 
 def _check_same_hand(learner, simulator, targets):

@@ -477,28 +477,15 @@ class SimulationRefined(_Learner):
         return a, float(np.linalg.norm(r.reshape(-1, 3), axis=1).mean())
 
 
-_WORKER_MODEL = None
-
-
-def _start_refine_worker(model_bytes):
-    import pickle
-
-    global _WORKER_MODEL
-    _WORKER_MODEL = pickle.loads(model_bytes)
-
-
-def _refine_in_worker(task):
+def _refine_in_worker(model, task):
     a, target = task
-    return _WORKER_MODEL._refine(a, target)
+    return model._refine(a, target)
 
 
 def _refine_in_processes(model, A, X, jobs):
     """Refine each (guess, target) pair in ``jobs`` spawned processes, one query per
     task (queries differ up to fivefold in time); results in the targets' order."""
-    import pickle
-
-    return spawned_map(_refine_in_worker, zip(A, X), jobs,
-                       initializer=_start_refine_worker, initargs=(pickle.dumps(model),))
+    return spawned_map(_refine_in_worker, zip(A, X), jobs, shared=model)
 
 
 class DDPGHER(_Learner):

@@ -34,32 +34,54 @@ def worker_count(n_jobs, n_tasks) -> int:
     return max(1, min(int(n_jobs) if n_jobs > 0 else cpus, n_tasks))
 
 
-def _start_worker(initializer, initargs):
+_NOTHING = object()
+_shared = _NOTHING            # in a worker: the unpickled ``shared`` object of spawned_map
+
+
+def _start_worker(initializer, initargs, shared_bytes):
+    import pickle
+
     from threadpoolctl import threadpool_limits
 
+    global _shared
     threadpool_limits(1)          # one core per process: the processes are the parallelism
+    if shared_bytes is not None:
+        _shared = pickle.loads(shared_bytes)
     if initializer is not None:
         initializer(*initargs)
 
 
-def spawned_map(function, tasks, jobs, initializer=None, initargs=()):
+def _call_with_shared(function_and_task):
+    function, task = function_and_task
+    return function(_shared, task)
+
+
+def spawned_map(function, tasks, jobs, initializer=None, initargs=(), shared=_NOTHING):
     """Yield ``function(task)`` for each task, computed in ``jobs`` spawned processes
     (each limited to one BLAS thread, ``initializer(*initargs)`` run once in each),
-    in the tasks' order. An exception (a failed task, or an interrupt of the caller)
-    cancels the queued tasks and is raised at once. ``function`` and ``initializer``
-    must be importable module-level functions (they travel by name).
+    in the tasks' order. With ``shared`` (a picklable object, e.g. a simulator), each
+    process unpickles it once and every call is ``function(shared, task)``: a large
+    object travels once per process, not once per task. An exception (a failed task,
+    or an interrupt of the caller) cancels the queued tasks and is raised at once.
+    ``function`` and ``initializer`` must be importable module-level functions (they
+    travel by name).
 
     >>> list(spawned_map(abs, [-1, 2, -3], jobs=2))
     [1, 2, 3]
+    >>> list(spawned_map(pow, [1, 2, 3], jobs=2, shared=10))
+    [10, 100, 1000]
     """
     import multiprocessing
+    import pickle
     from concurrent.futures import ProcessPoolExecutor
 
+    shared_bytes = None if shared is _NOTHING else pickle.dumps(shared)
     # spawned, not forked: a fork of a kernel that has run torch can hang
     pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_start_worker, initargs=(initializer, initargs))
+                               initializer=_start_worker, initargs=(initializer, initargs, shared_bytes))
+    calls = tasks if shared_bytes is None else ((function, task) for task in tasks)
     try:
-        yield from pool.map(function, tasks)
+        yield from pool.map(function if shared_bytes is None else _call_with_shared, calls)
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise

@@ -28,3 +28,19 @@ def test_a_bad_n_jobs_is_refused(bad):
 
 def test_never_more_processes_than_tasks():
     assert worker_count(-1, 1) == 1 and worker_count(8, 3) == 3 and worker_count(None, 100) == 1
+
+
+class CountsPickling:
+    pickled = 0
+
+    def __reduce__(self):
+        CountsPickling.pickled += 1
+        return (CountsPickling, ())
+
+
+def test_a_shared_object_goes_to_every_call_and_is_pickled_once():
+    CountsPickling.pickled = 0
+    kinds = [CountsPickling, int] * 3
+    assert list(spawned_map(isinstance, kinds, jobs=2, shared=CountsPickling())) == [True, False] * 3
+    assert CountsPickling.pickled == 1
+    assert list(spawned_map(pow, [1, 2], jobs=2, shared=3)) == [3, 9]
