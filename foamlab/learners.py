@@ -538,6 +538,9 @@ class DDPGHER(_Learner):
     ...                 on_checkpoint=lambda steps, m: seen.append(steps))
     >>> seen, model.predict(train.fingertips[:2]).shape
     ([20, 40], (2, 10))
+    >>> activations, fingertips = model.rollout(train.fingertips[0])   # rest, then 5 actions
+    >>> activations.shape, fingertips.shape
+    ((6, 10), (6, 12))
     """
 
     def __init__(self, simulator=None, total_timesteps=20000, max_steps=5, step_size=0.25,
@@ -690,14 +693,29 @@ class DDPGHER(_Learner):
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)
+        return self._clip(np.array([self._rollout(goal)[0][-1] for goal in X]))
+
+    def rollout(self, target_fingertips):
+        """The policy's episode toward one target, as ``predict`` plays it: the
+        activations and fingertips (m, flattened) at rest and after each of its
+        ``max_steps`` actions, arrays of ``max_steps + 1`` rows (where a step's solve
+        failed, the fingertips stay those of the last pose that converged). See the
+        class example."""
+        X = self._check_fitted(np.atleast_2d(np.asarray(target_fingertips, dtype=float)))
+        if len(X) != 1:
+            raise ValueError(f"rollout takes one target (one row of fingertips), got {len(X)}; "
+                             f"predict takes many")
+        return self._rollout(X[0])
+
+    def _rollout(self, goal):
         if self._rollout_env is None:
             self._rollout_env = self._env(self.simulator.copy(), reservoir_size=5000)
         env = self._rollout_env
-        out = np.empty((len(X), env.action_space.shape[0]))
-        for i, goal in enumerate(X):
-            obs = env.set_goal(goal)
-            for _ in range(self.max_steps):
-                action, _ = self.model_.predict(obs, deterministic=True)
-                obs, _, _, _, _ = env.step(action)
-            out[i] = env._a
-        return self._clip(out)
+        obs = env.set_goal(goal)
+        steps = [(env._a.copy(), env._res.fingertips.ravel().copy())]
+        for _ in range(self.max_steps):
+            action, _ = self.model_.predict(obs, deterministic=True)
+            obs, _, _, _, _ = env.step(action)
+            steps.append((env._a.copy(), env._res.fingertips.ravel().copy()))
+        activations, fingertips = map(np.array, zip(*steps))
+        return activations, fingertips

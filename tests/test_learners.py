@@ -219,6 +219,15 @@ def test_ddpg_her_trains_and_predicts(finger_data):
     assert model.n_simulations_ >= 120              # simulator calls are its samples
     pred = model.predict(test.fingertips[:3])
     assert pred.shape == (3, hand.n_tendons) and pred.min() >= 0 and pred.max() <= 1
+    activations, fingertips = model.rollout(test.fingertips[1])       # the episode predict plays
+    assert activations.shape == (6, hand.n_tendons) and fingertips.shape == (6, 3)
+    # the same policy and target; solves warm-started from other kept poses agree to tolerance
+    np.testing.assert_allclose(activations[-1], pred[1], rtol=0, atol=1e-6)
+    assert not activations[0].any()
+    np.testing.assert_allclose(fingertips[0], foamlab.Simulator(hand).solve(activations[0]).fingertips.ravel(),
+                               atol=1e-9)
+    with pytest.raises(ValueError, match="one target"):
+        model.rollout(test.fingertips[:2])
     with pytest.raises(ValueError, match="simulator"):
         learners.DDPGHER().fit(train.fingertips, train.activations)
 
