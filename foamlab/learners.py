@@ -679,8 +679,9 @@ class DDPGHER(_Learner):
         learner = cls(simulator, **params)
         run = header["run"]
         if run["hand"] != simulator.hand.digest():
+            name = simulator.hand.metadata.get("name", "unnamed")
             raise ValueError(f"{path} is a policy for another hand (digest {run['hand']}), "
-                             f"not for this one (digest {simulator.hand.digest()}, {simulator.hand.metadata.get('name', 'unnamed')})")
+                             f"not for this one ({name}, digest {simulator.hand.digest()})")
         if run["simulator"] != learner._physics():
             raise ValueError(f"{path} was trained on a simulator with other physics {run['simulator']}, "
                              f"not this one's {learner._physics()}")
@@ -693,7 +694,10 @@ class DDPGHER(_Learner):
 
     def predict(self, target_fingertips):
         X = self._check_fitted(target_fingertips)
-        return self._clip(np.array([self._rollout(goal)[0][-1] for goal in X]))
+        out = np.empty((len(X), self.env_.action_space.shape[0]))
+        for i, goal in enumerate(X):
+            out[i] = self._rollout(goal)[0][-1]
+        return self._clip(out)
 
     def rollout(self, target_fingertips):
         """The policy's episode toward one target, as ``predict`` plays it: the
