@@ -417,10 +417,8 @@ def _ddpg_curve(train, test_targets, simulator, seed, budgets, rows, have, on_ro
 
 
 def _stored_policy(steps, seed, folders):
-    for folder in folders:
-        if folder is not None and policy_path(folder, steps, seed).is_file():
-            return policy_path(folder, steps, seed)
-    return None
+    paths = (policy_path(folder, steps, seed) for folder in folders if folder is not None)
+    return next((path for path in paths if path.is_file()), None)
 
 
 def fit_models(train: Dataset, methods, sizes, seeds, models, jobs=1, progress=print):

@@ -457,6 +457,9 @@ class SimulationRefined(_Learner):
         for _ in range(self.max_iter):
             if np.abs(r).max() < self.tol or flat >= 2:
                 break
+            # a fresh Jacobian each step, not Broyden's update of the last one: that saves
+            # its factorisation but takes more steps (30 anthropomorphic targets, loaded
+            # machine: 1.87 s a query against 1.49 s, the same errors)
             J = sim.fingertip_jacobian(res)
             for _ in range(8):
                 a_new = self._taut(np.clip(a + self._step(J, r, a, lam), self.low, self.high), res)
@@ -574,7 +577,7 @@ class DDPGHER(_Learner):
         from stable_baselines3 import DDPG, HerReplayBuffer
         from stable_baselines3.common.noise import NormalActionNoise
 
-        from .rl import load_training, save_training
+        from .rl import layer_sizes, load_training, save_training
 
         X, Y = _check_xy(fingertips, activations)
         stops = self._stops()
@@ -586,7 +589,7 @@ class DDPGHER(_Learner):
         resumed = None if key is None else load_training(self.save_dir, self.env_, key, stops[-1])
         if resumed is None:
             n_t = self.env_.action_space.shape[0]
-            policy_kwargs = None if self.net_arch is None else {"net_arch": [int(n) for n in self.net_arch]}
+            policy_kwargs = None if self.net_arch is None else {"net_arch": layer_sizes(self.net_arch)}
             self.model_ = DDPG(
                 "MultiInputPolicy", self.env_, seed=self.seed, verbose=0, batch_size=self.batch_size,
                 policy_kwargs=policy_kwargs,
@@ -617,11 +620,13 @@ class DDPGHER(_Learner):
         """What a saved run must share with this fit to be continued by it."""
         import hashlib
 
+        from .rl import layer_sizes
+
         # the setup options added later count only where they differ from their defaults,
         # so that runs saved before them still resume
         later = {"goal_units": "m", "action": "delta", "net_arch": None}
-        params = {k: (list(v) if k == "net_arch" and v is not None else v)
-                  for k, v in self.get_params().items()
+        given = dict(self.get_params(), net_arch=layer_sizes(self.net_arch))
+        params = {k: v for k, v in given.items()
                   if k not in ("simulator", "total_timesteps", "checkpoints", "save_dir")
                   and not (k in later and v == later[k])}
         goal_digest = hashlib.sha1(np.ascontiguousarray(goals).tobytes()).hexdigest() \
@@ -653,14 +658,13 @@ class DDPGHER(_Learner):
         >>> bool(np.allclose(again.predict(train.fingertips[:2]), model.predict(train.fingertips[:2])))
         True
         """
-        from .rl import save_policy
+        from .rl import layer_sizes, save_policy
 
         if not hasattr(self, "model_"):
             raise ValueError("DDPGHER is not fitted yet: call fit(fingertips, activations)")
         params = {k: v for k, v in self.get_params().items() if k not in ("simulator", "save_dir")}
         params["checkpoints"] = [int(c) for c in params["checkpoints"]]
-        if params["net_arch"] is not None:
-            params["net_arch"] = [int(n) for n in params["net_arch"]]
+        params["net_arch"] = layer_sizes(params["net_arch"])
         header = {"params": params, "steps": int(self.steps_), "n_simulations": int(self.n_simulations_),
                   "n_features_in": int(self.n_features_in_), "run": self.run_key_, "notes": notes}
         return save_policy(self.model_.actor, path, header)

@@ -393,13 +393,26 @@ def read_policy(path):
     return header, weights
 
 
+def layer_sizes(net_arch):
+    """``net_arch`` as plain ints (JSON-able, what stable-baselines3 takes); None stays
+    None (stable-baselines3's default layers).
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> layer_sizes(np.array([64, 64])), layer_sizes(None)
+    ([64, 64], None)
+    """
+    return None if net_arch is None else [int(n) for n in net_arch]
+
+
 def policy_on(env, weights, net_arch=None):
     """stable-baselines3's DDPG policy for ``env`` with the actor ``weights`` of
     :func:`read_policy` (the critics stay untrained: acting needs only the actor)."""
     from stable_baselines3.td3.policies import MultiInputPolicy
 
     policy = MultiInputPolicy(env.observation_space, env.action_space, lambda _: 0.0,
-                              net_arch=None if net_arch is None else [int(n) for n in net_arch], n_critics=1)
+                              net_arch=layer_sizes(net_arch), n_critics=1)
     try:
         policy.actor.load_state_dict(weights)
     except RuntimeError as err:
