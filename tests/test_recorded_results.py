@@ -69,10 +69,11 @@ POLICIES = sorted((DATA / "policies" / "anthropomorphic").glob("ddpg_her_n*_seed
 def test_the_shipped_ddpg_policies_are_the_recorded_runs(anthropomorphic_train):
     """Each shipped DDPG + HER policy is of the shipped hand and physics (it loads),
     was trained on the goals the recorded curve's run used (the first 10,000 poses of
-    the shipped set) and is the policy behind a recorded row: the same seed, budget
-    and count of simulator calls."""
+    the shipped set) and is the policy behind a recorded row of the curve (100
+    targets) and of the table (1,000 targets): the same seed, budget and count of
+    simulator calls."""
     assert len(POLICIES) == 3, "the three seeds' 10,000-step policies"
-    rows = json.loads((DATA / "ik_fig9_anthropomorphic.json").read_text())["rows"]
+    tables = [json.loads((DATA / name).read_text())["rows"] for name in ANTHRO]
     sim = foamlab.Simulator(foamlab.hands.anthropomorphic())
     make, _ = ik.METHODS["ddpg_her"]
     for path in POLICIES:
@@ -80,5 +81,8 @@ def test_the_shipped_ddpg_policies_are_the_recorded_runs(anthropomorphic_train):
         assert path == ik.policy_path(path.parent, policy.steps_, policy.seed)
         goals = anthropomorphic_train.fingertips[:policy.steps_]
         assert policy.run_key_ == make(sim, policy.seed, policy.steps_)._run_key(goals), path.name
-        row = next(r for r in rows if (r["method"], r["size"], r["seed"]) == ("ddpg_her", policy.steps_, policy.seed))
-        assert policy.n_simulations_ == row["samples"], path.name
+        for rows, name in zip(tables, ANTHRO):
+            row = next((r for r in rows if (r["method"], r["size"], r["seed"]) == ("ddpg_her", policy.steps_, policy.seed)),
+                       None)
+            assert row is not None, f"{name} has no row of {path.name}"
+            assert policy.n_simulations_ == row["samples"], f"{name}, {path.name}"
