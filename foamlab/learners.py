@@ -459,7 +459,7 @@ class SimulationRefined(_Learner):
                 break
             # a fresh Jacobian each step, not Broyden's update of the last one: that saves
             # its factorisation but takes more steps (30 anthropomorphic targets, loaded
-            # machine: 1.87 s a query against 1.49 s, the same errors)
+            # machine: 1.87 s a query against 1.49 s; errors 0.0048 against 0.0045 mm mean)
             J = sim.fingertip_jacobian(res)
             for _ in range(8):
                 a_new = self._taut(np.clip(a + self._step(J, r, a, lam), self.low, self.high), res)
