@@ -293,7 +293,12 @@ class SimulationRefined(_Learner):
     activations as far as they should go (clipping an unconstrained step does not).
     A tendon that is slack at the current pose has a zero Jacobian column, so every
     trial lifts such tendons to where they just start to pull: the pose barely
-    changes, and the next Jacobian says what pulling them would do.
+    changes, and the next Jacobian says what pulling them would do. The other side
+    of that kink: a step that would slacken a taut tendon is held where its predicted
+    tension (:meth:`foamlab.Simulator.tension_jacobian`) reaches zero, since past it
+    the tendon no longer pulls and the Jacobian, which assumes it does, mispredicts.
+    Before, such tendons went slack and taut on alternate steps, and a tail of
+    queries crept to the tolerance in 15-30 steps whose predicted gains never came.
 
     Each query's first solve starts from rest, softened where its tendons would pull
     with more than ``soft_start_force`` (N; :attr:`foamlab.Simulator.soft_start_force`,
@@ -338,15 +343,19 @@ class SimulationRefined(_Learner):
     >>> target = sim.solve(np.full(10, 0.4)).fingertips.ravel()
     >>> ik = SimulationRefined(sim).fit(train.fingertips, train.activations)
     >>> a = ik.predict(target[None])
-    >>> bool(ik.last_errors_[0] < 1e-5)          # within 10 um of the target
+    >>> bool(ik.last_errors_[0] < 5e-5)          # within 50 um of the target
     True
     """
 
     #: an accepted step that shortens the fingertip error by less than this fraction
     #: of it is flat; two flat steps in a row end the refinement
-    FLAT_GAIN = 1e-3
+    FLAT_GAIN = 3e-2
+    #: metres of fingertip error that a newton of predicted negative tension weighs as
+    #: in a step's least squares: a tendon the step would make slack is held at zero
+    #: tension all but exactly (1e-3 gave the same times and errors, 30 targets)
+    SLACK_WEIGHT = 1.0
 
-    def __init__(self, simulator, base=None, max_iter=20, tol=1e-5, low=0.0, high=1.0,
+    def __init__(self, simulator, base=None, max_iter=20, tol=5e-5, low=0.0, high=1.0,
                  warm_start=None, reservoir_size=5000, seed_poses=0, seed=0,
                  soft_start_force=100.0, damping_floor=1e-2, n_jobs=None):
         self.simulator, self.base, self.max_iter, self.tol = simulator, base, max_iter, tol
@@ -417,25 +426,47 @@ class SimulationRefined(_Learner):
             self.reservoir_.add(res)
 
     def _taut(self, a, res):
-        """``a`` with every tendon slack at ``res`` lifted to where it starts to pull
-        (plus 1e-6), where that is within the range."""
+        """``a`` with every tendon slack at ``res`` lifted to where it starts to pull,
+        where that is within the range: to a tenth of the simulator's force tolerance,
+        so that at ``res`` itself the lifted pose needs no Newton step (a margin of 1e-6
+        in activation pulled with about 6 mN on the anthropomorphic hand, and the solve
+        that lifts took 7 Newton steps)."""
         sim = self.simulator
-        threshold = (1.0 - res.tendon_lengths / sim.rest_lengths) / sim.max_contraction + 1e-6
+        per_activation = sim.tendon_stiffness * sim.rest_lengths * sim.max_contraction    # N
+        threshold = ((1.0 - res.tendon_lengths / sim.rest_lengths) / sim.max_contraction
+                     + 0.1 * sim.force_tol / per_activation)
         lift = (res.tendon_tensions <= 0) & (threshold <= self.high) & (threshold > a)
         return np.where(lift, threshold, a)
 
-    def _step(self, J, r, a, lam):
+    def _step(self, J, r, a, lam, tensions=None, G=None):
         """The damped step that minimises |J s + r|^2 + lam |D s|^2 within the bounds,
         D^2 = diag(J^T J) + damping_floor max(diag(J^T J)) (Marquardt's scaling, plus a
-        Levenberg part that is the same for every tendon)."""
+        Levenberg part that is the same for every tendon).
+
+        With the tendons' ``tensions`` (N) and their Jacobian ``G``
+        (:meth:`foamlab.Simulator.tension_jacobian`), a taut tendon that the step would
+        make slack (predicted tension T + G s < 0) is held at zero predicted tension
+        instead (a row SLACK_WEIGHT (G s + T) added, then the step solved again): past
+        that point it no longer pulls, so J, which assumes it does, mispredicts there."""
         from scipy.optimize import lsq_linear
 
         scale = np.einsum("ij,ij->j", J, J)
         damping = np.sqrt(lam * (scale + self.damping_floor * scale.max()) + 1e-12)
-        M = np.vstack([J, np.diag(damping)])
-        rhs = np.concatenate([-r, np.zeros(a.size)])
         lo, hi = self.low - a, self.high - a
-        return lsq_linear(M, rhs, bounds=(np.minimum(lo, 0.0) - 1e-15, np.maximum(hi, 0.0) + 1e-15)).x
+        bounds = (np.minimum(lo, 0.0) - 1e-15, np.maximum(hi, 0.0) + 1e-15)
+        held = np.zeros(a.size, dtype=bool)
+        while True:
+            rows, rhs = [J, np.diag(damping)], [-r, np.zeros(a.size)]
+            if held.any():
+                rows.append(self.SLACK_WEIGHT * G[held])
+                rhs.append(-self.SLACK_WEIGHT * tensions[held])
+            step = lsq_linear(np.vstack(rows), np.concatenate(rhs), bounds=bounds).x
+            if G is None:
+                return step
+            slackened = (tensions > 0) & ~held & (tensions + G @ step < 0)
+            if not slackened.any():
+                return step
+            held |= slackened
 
     def _refine(self, a, target):
         # not foamlab.posing.gauss_newton: that one keeps tendons that barely move the
@@ -460,9 +491,11 @@ class SimulationRefined(_Learner):
             # a fresh Jacobian each step, not Broyden's update of the last one: that saves
             # its factorisation but takes more steps (30 anthropomorphic targets, loaded
             # machine: 1.87 s a query against 1.49 s; errors 0.0048 against 0.0045 mm mean)
-            J = sim.fingertip_jacobian(res)
+            N = sim.node_jacobian(res)
+            J, G = sim.fingertip_jacobian(res, N), sim.tension_jacobian(res, N)
             for _ in range(8):
-                a_new = self._taut(np.clip(a + self._step(J, r, a, lam), self.low, self.high), res)
+                step = self._step(J, r, a, lam, res.tendon_tensions, G)
+                a_new = self._taut(np.clip(a + step, self.low, self.high), res)
                 trial = sim.solve(a_new, x0=res)
                 r_new = trial.fingertips.ravel() - target
                 if trial.converged and float(r_new @ r_new) < cost:

@@ -983,10 +983,11 @@ class Simulator:
         return None
 
     # ------------------------------------------------------------ sensitivities
-    def fingertip_jacobian(self, res: SolveResult) -> np.ndarray:
+    def fingertip_jacobian(self, res: SolveResult, node_jacobian=None) -> np.ndarray:
         """d(fingertips)/d(activations) at an equilibrium, (3 n_fingers, n_tendons) in m.
 
-        The fingertip rows of :meth:`node_jacobian`.
+        The fingertip rows of :meth:`node_jacobian` (pass ``node_jacobian``, that
+        method's result at ``res``, to save its factorisation and solves).
 
         Example
         -------
@@ -996,7 +997,47 @@ class Simulator:
         >>> J.shape
         (12, 10)
         """
-        return np.asarray(self._tip_op @ self.node_jacobian(res))
+        if node_jacobian is None:
+            node_jacobian = self.node_jacobian(res)
+        return np.asarray(self._tip_op @ self._check_node_jacobian(node_jacobian))
+
+    def tension_jacobian(self, res: SolveResult, node_jacobian=None) -> np.ndarray:
+        """d(tendon tensions)/d(activations) at an equilibrium, (n_tendons, n_tendons)
+        in N: row t is how tendon t's tension changes with each activation, the foam's
+        response included.
+
+        For a taut tendon below its force limit, T_t = k_t (l_t(x) - l_c,t(a_t)) and
+        l_c,t = l0_t (1 - a_t max_contraction_t), so dT_t/da = k_t (dl_t/dx dx/da +
+        l0_t max_contraction_t e_t), with dx/da from :meth:`node_jacobian` (pass it as
+        ``node_jacobian`` if you have it). Rows of slack tendons and of tendons at their
+        limit are zero: their tension does not change with a small step. A tendon
+        whose predicted tension ``T + G s`` falls below zero goes slack on the step s,
+        where the linear model of the fingertips no longer holds.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> G = sim.tension_jacobian(sim.solve(np.full(10, 0.2)))
+        >>> G.shape, bool(G[0, 0] > 0)            # pulling a tendon harder tightens it
+        ((10, 10), True)
+        """
+        if node_jacobian is None:
+            node_jacobian = self.node_jacobian(res)
+        N = self._check_node_jacobian(node_jacobian)
+        G = np.zeros((self.hand.n_tendons, self.hand.n_tendons))
+        pulling = self.tendon_stiffness * (res.tendon_lengths - self.contracted_lengths(res.activations))
+        for t in np.nonzero((pulling > 0) & (pulling < self.max_tension))[0]:
+            G[t] = self.tendon_stiffness * (self._length_gradient(res.x, t).ravel() @ N)
+            G[t, t] += self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]
+        return G
+
+    def _check_node_jacobian(self, N):
+        N = np.asarray(N, dtype=float)
+        if N.shape != (3 * self.n_nodes, self.hand.n_tendons):
+            raise ValueError(f"node_jacobian must be node_jacobian(res)'s ({3 * self.n_nodes}, "
+                             f"{self.hand.n_tendons}) array, got shape {N.shape}")
+        return N
 
     def node_jacobian(self, res: SolveResult) -> np.ndarray:
         """d(node positions)/d(activations) at an equilibrium, (3 n_nodes, n_tendons) in m.

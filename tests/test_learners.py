@@ -60,7 +60,7 @@ def test_local_linear_beats_nearest_neighbour_and_refinement_beats_both(finger_d
     for name, model in [("nn", learners.NearestNeighbor()), ("ll", learners.LocalLinear(k=12))]:
         model.fit(train.fingertips, train.activations)
         err[name] = _resimulated_error(sim, model.predict(test.fingertips), test.fingertips)
-    refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor())
+    refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor(), tol=1e-5)
     refined.fit(train.fingertips, train.activations)
     pred = refined.predict(test.fingertips)
     err["refined"] = _resimulated_error(sim, pred, test.fingertips)
@@ -149,8 +149,8 @@ def test_refinement_stops_when_it_stalls(finger_data):
     hand, train, test = finger_data
     sim = foamlab.Simulator(hand)
     jacobians = []
-    jacobian = sim.fingertip_jacobian
-    sim.fingertip_jacobian = lambda res: jacobians.append(1) or jacobian(res)
+    jacobian = sim.node_jacobian
+    sim.node_jacobian = lambda res: jacobians.append(1) or jacobian(res)
     refined = learners.SimulationRefined(sim, base=learners.NearestNeighbor(), tol=1e-12)
     refined.fit(train.fingertips, train.activations)
     refined.FLAT_GAIN = 0.0                                 # never flat: runs to max_iter or no progress
@@ -172,6 +172,21 @@ def test_a_refinement_step_at_a_bound_still_moves_the_other_activations():
     free = -np.linalg.solve(J.T @ J + 1e-9 * np.diag(np.diag(J.T @ J)), J.T @ r)
     clipped = np.clip(a + free, 0.0, 1.0) - a
     assert np.linalg.norm(J @ step + r) < 0.5 * np.linalg.norm(J @ clipped + r)
+
+
+def test_a_step_that_would_slacken_a_taut_tendon_stops_where_its_tension_reaches_zero():
+    refined = learners.SimulationRefined(simulator=None)
+    J = np.array([[1.0, 0.5], [0.0, 1.0]])
+    r = np.array([0.0, 0.2])                            # wants s1 = -0.2: tendon 1 eased off
+    a = np.array([0.5, 0.5])
+    tensions = np.array([3.0, 2.0])                     # N
+    G = np.array([[40.0, 5.0], [5.0, 20.0]])            # tendon 1 goes slack at s1 of about -0.1
+    free = refined._step(J, r, a, lam=1e-9)
+    held = refined._step(J, r, a, lam=1e-9, tensions=tensions, G=G)
+    assert (tensions + G @ free)[1] < -1.0              # the linear model alone sends it slack
+    np.testing.assert_allclose((tensions + G @ held)[1], 0.0, atol=0.01)
+    assert (tensions + G @ held)[0] > 0                 # the other tendon stays taut
+    np.testing.assert_allclose(refined._step(J, r, a, 1e-9, tensions, np.zeros((2, 2))), free)
 
 
 def test_the_damping_floor_keeps_a_weak_tendon_from_crossing_its_range():

@@ -335,6 +335,26 @@ def test_fingertip_jacobian_matches_finite_differences(four_finger_sim):
         np.testing.assert_allclose(J[:, t], fd, atol=2e-3 * np.abs(fd).max() + 1e-7)
 
 
+def test_tension_jacobian_matches_finite_differences(four_finger_sim):
+    sim = Simulator(four_finger_sim.hand, force_tol=1e-9)
+    a = np.linspace(0.1, 0.3, 10)
+    res = sim.solve(a)
+    N = sim.node_jacobian(res)
+    G = sim.tension_jacobian(res, N)
+    np.testing.assert_array_equal(G, sim.tension_jacobian(res))
+    np.testing.assert_array_equal(sim.fingertip_jacobian(res, N), sim.fingertip_jacobian(res))
+    h = 1e-5
+    for t in (0, 3, 8):
+        ap, am = a.copy(), a.copy()
+        ap[t] += h
+        am[t] -= h
+        fd = (sim.solve(ap, x0=res).tendon_tensions - sim.solve(am, x0=res).tendon_tensions) / (2 * h)
+        np.testing.assert_allclose(G[:, t], fd, atol=2e-3 * np.abs(fd).max() + 1e-6)
+    assert np.all(G[res.tendon_tensions == 0] == 0)     # a slack tendon's tension stays 0
+    with pytest.raises(ValueError, match="node_jacobian must be"):
+        sim.tension_jacobian(res, N[:, :3])
+
+
 def test_slack_tendon_has_zero_sensitivity(finger):
     sim = Simulator(finger)
     res = sim.solve(np.array([0.3, 0.0]))   # the extensor is stretched ... or slack
