@@ -144,6 +144,51 @@ def evaluate(learner, simulator, targets, name=None, n_jobs=None):
             "query_ms": float(query_ms), "unconverged": int((~np.isfinite(e)).sum())}
 
 
+def query_latency(train: Dataset, targets, simulator, size=None, progress=None, **params):
+    """Time simulation-refined IK one query at a time, as someone posing the hand asks
+    for it: :class:`foamlab.learners.SimulationRefined` (local-linear's guess, the
+    other parameters ``params``) fitted on the first ``size`` training poses (all by
+    default), then one ``predict`` per target, in this process.
+
+    Returns a dict: ``seconds`` and ``errors_mm`` per query (the refinement's own
+    final mean fingertip error, from its last converged solve), and ``mean_s``,
+    ``median_s``, ``p90_s``, ``max_s``, ``under_1s`` (the share of queries under a
+    second), ``mean_mm``, ``median_mm``, ``max_mm``, ``n_targets``, ``size``.
+    ``progress``: a callable given each query's (index, seconds, error in mm).
+
+    Example
+    -------
+    >>> import foamlab
+    >>> from foamlab.datasets import generate
+    >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+    >>> train = generate(sim.hand, 40, seed=0, progress=False)
+    >>> test = generate(sim.hand, 2, seed=1, progress=False)
+    >>> out = query_latency(train, test.fingertips, sim)
+    >>> out["n_targets"], bool(out["mean_mm"] < 0.1)
+    (2, True)
+    """
+    X = np.atleast_2d(np.asarray(targets, dtype=float))
+    train.check_hand(simulator.hand)
+    rows = _training_rows(train, size or int(train.converged.sum()))
+    model = L.SimulationRefined(simulator, base=L.LocalLinear(), **params)
+    model.fit(train.fingertips[rows], train.activations[rows])
+    _check_same_hand(model, simulator, X)
+    seconds, errors = [], []
+    for i, target in enumerate(X):
+        t0 = time.perf_counter()
+        model.predict(target[None])
+        seconds.append(time.perf_counter() - t0)
+        errors.append(1e3 * float(model.last_errors_[0]))
+        if progress:
+            progress(i, seconds[-1], errors[-1])
+    t, e = np.array(seconds), np.array(errors)
+    return {"n_targets": len(X), "size": len(rows), "seconds": seconds, "errors_mm": errors,
+            "mean_s": float(t.mean()), "median_s": float(np.median(t)),
+            "p90_s": float(np.percentile(t, 90)), "max_s": float(t.max()),
+            "under_1s": float(np.mean(t < 1.0)), "mean_mm": float(e.mean()),
+            "median_mm": float(np.median(e)), "max_mm": float(e.max())}
+
+
 def smoothness(learner, targets, n_paths=10, n_points=25, seed=0):
     """How much a learner's activations jump along straight lines between targets:
     per path the largest |delta a| / |delta x| between neighbouring points (1/m);
@@ -716,6 +761,31 @@ def _ints(text):
     return [int(s) for s in text.split(",") if s]
 
 
+def _latency(args):
+    from . import Simulator
+
+    train, test = Dataset.load(args.train), Dataset.load(args.test)
+    if args.targets < 1:
+        raise ValueError(f"--targets must be at least 1, got {args.targets}")
+    hand = dataset_hand(train, what="the training set")
+    test.check_hand(hand)
+    params = {} if args.tol is None else {"tol": args.tol}
+    out = query_latency(train, _targets(test, args.targets), Simulator(hand), args.size,
+                        progress=lambda i, s, e: print(f"query {i}: {s:.3f} s, {e:.4f} mm", flush=True),
+                        **params)
+    print(f"{out['n_targets']} queries, one at a time, fitted on {out['size']:,} poses: mean "
+          f"{out['mean_s']:.3f} s, median {out['median_s']:.3f}, p90 {out['p90_s']:.2f}, max "
+          f"{out['max_s']:.2f}; {out['under_1s']:.0%} under 1 s; error mean {out['mean_mm']:.4f} mm, "
+          f"median {out['median_mm']:.4f}, max {out['max_mm']:.4f}")
+    if args.out:
+        out["metadata"] = {"train": str(args.train), "test": str(args.test), "hand": train.metadata.get("hand"), "hand_digest": hand.digest(),
+                           "train_digest": _digest(train), "test_digest": _digest(test),
+                           "recorded": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **params}
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
+        print(f"wrote {args.out}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(prog="python -m foamlab.ik",
                                      description="Inverse kinematics: compare learners by re-simulation.")
@@ -726,6 +796,14 @@ def main(argv=None):
                        formatter_class=fmt)
     m = sub.add_parser("merge", help="join comparisons of the same data run in separate folders",
                        formatter_class=fmt)
+    q = sub.add_parser("latency", help="time simulation-refined IK one query at a time",
+                       formatter_class=fmt)
+    q.add_argument("--train", required=True, help="training dataset (.npz from foamlab.datasets)")
+    q.add_argument("--test", required=True, help="held-out dataset: its converged poses' fingertips are the targets")
+    q.add_argument("--size", type=int, default=None, help="fit on the first SIZE training poses (default: all)")
+    q.add_argument("--targets", type=int, default=60, help="the first N test targets")
+    q.add_argument("--tol", type=float, default=None, help="SimulationRefined's tol (m; default: its own)")
+    q.add_argument("--out", default=None, help="write the times and errors to this .json file")
     m.add_argument("sources", nargs="+", help="folders written by compare")
     m.add_argument("--out", required=True, help="folder to write the merged results to")
     for p in (c, f):
@@ -759,6 +837,9 @@ def main(argv=None):
     from foamlab import ik        # by module, not __main__, so names pickle and print right
 
     try:
+        if args.command == "latency":
+            _latency(args)
+            return
         if args.command == "merge":
             rows = ik.merge(args.out, args.sources)
             print(f"wrote {args.out}/results.json, results.csv, fig9.png ({len(rows)} rows)")

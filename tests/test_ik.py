@@ -278,3 +278,25 @@ def test_format_summary_averages_seeds_and_skips_methods_with_their_sizes():
     assert lines[1].split() == ["mlp", "3.500", "/", "6.000", "-"]    # mean of two seeds
     assert lines[2].split() == ["ridge", "-", "4.200", "/", "6.000"]
     assert len(lines) == 3
+
+
+def test_latency_times_single_queries_and_writes_them(sets, tmp_path):
+    hand, train, test = sets
+    out = ik.query_latency(train, test.fingertips[:3], foamlab.Simulator(hand), size=100)
+    assert out["n_targets"] == 3 == len(out["seconds"]) == len(out["errors_mm"]) and out["size"] == 100
+    assert out["max_s"] >= out["median_s"] > 0 and out["mean_mm"] < 0.1
+    other = generate(foamlab.hands.four_finger(), 2, seed=0, progress=False)
+    with pytest.raises(ValueError, match="another hand"):
+        ik.query_latency(other, test.fingertips[:1], foamlab.Simulator(hand))
+    train_path, test_path = tmp_path / "train.npz", tmp_path / "test.npz"
+    train.save(train_path)
+    test.save(test_path)
+    done = subprocess.run([sys.executable, "-m", "foamlab.ik", "latency", "--train", str(train_path),
+                           "--test", str(test_path), "--targets", "2", "--out", str(tmp_path / "lat.json")],
+                          capture_output=True, text=True, check=True)
+    assert "2 queries, one at a time" in done.stdout
+    record = json.loads((tmp_path / "lat.json").read_text())
+    assert len(record["seconds"]) == 2 and record["metadata"]["test_digest"]
+    bad = subprocess.run([sys.executable, "-m", "foamlab.ik", "latency", "--train", str(train_path),
+                          "--test", str(test_path), "--targets", "0"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--targets must be at least 1" in bad.stderr
