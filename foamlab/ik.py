@@ -529,7 +529,8 @@ def _draw_curves(ax, rows, names, colors, title):
     ax.set_title(title)
     ax.set_xlabel("training samples (simulator calls for DDPG + HER)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:      # none when only undrawn methods were run
+        ax.legend(fontsize=8)
 
 
 def plot_learning_curves(rows, path, title=None):

@@ -284,8 +284,9 @@ class SimulationRefined(_Learner):
 
     ``fit`` fits the base learner (:class:`LocalLinear` unless ``base`` is given);
     ``predict`` refines each target until every fingertip coordinate is within
-    ``tol`` (m), for ``max_iter`` steps at most, or until it stalls (two steps in a
-    row that shorten the error by less than ``FLAT_GAIN`` of it). ``last_errors_`` holds the final mean fingertip
+    ``tol`` (m; 50 um by default, far below what motion capture resolves), for
+    ``max_iter`` steps at most, or until it stalls (two steps in a row that shorten
+    the error by less than ``FLAT_GAIN`` of it, 0.1 %). ``last_errors_`` holds the final mean fingertip
     distance per target (m).
 
     Each step solves the bound-constrained linearised problem (scipy's
@@ -299,6 +300,16 @@ class SimulationRefined(_Learner):
     the tendon no longer pulls and the Jacobian, which assumes it does, mispredicts.
     Before, such tendons went slack and taut on alternate steps, and a tail of
     queries crept to the tolerance in 15-30 steps whose predicted gains never came.
+
+    Measured one query at a time, interleaved target by target, on the idle 2-core
+    VM: 60 held-out anthropomorphic targets, local-linear fitted on 10,000 poses,
+    **0.97 s per query** (median 0.88, 63 % under 1 s; 0.0092 mm mean, at most 0.11)
+    against 1.46 s (median 1.25, 30 % under 1 s; 0.0065 mm, at most 0.056) for the
+    refinement before (tolerance 10 um, no tension hold, slack tendons lifted by 1e-6
+    in activation, whose solve took 7 Newton steps); with a 10 um tolerance 1.10 s,
+    0.0035 mm. Run alone (``python -m foamlab.ik latency``, three runs) 1.04-1.15 s:
+    this VM's speed varies by a tenth from run to run. Four-finger hand (60 targets,
+    2,000 poses): 0.19 s against 0.30 s, 0.011 mm mean against 0.0045.
 
     Each query's first solve starts from rest, softened where its tendons would pull
     with more than ``soft_start_force`` (N; :attr:`foamlab.Simulator.soft_start_force`,
@@ -349,7 +360,7 @@ class SimulationRefined(_Learner):
 
     #: an accepted step that shortens the fingertip error by less than this fraction
     #: of it is flat; two flat steps in a row end the refinement
-    FLAT_GAIN = 3e-2
+    FLAT_GAIN = 1e-3
     #: metres of fingertip error that a newton of predicted negative tension weighs as
     #: in a step's least squares: a tendon the step would make slack is held at zero
     #: tension all but exactly (1e-3 gave the same times and errors, 30 targets)

@@ -274,7 +274,10 @@ class Simulator:
         # Newton step that cuts the largest nodal force below ``newton_ratio`` times its
         # old value lets the next step reuse the factor; quasi-Newton steps on a
         # reused factor continue while each cuts it below ``chord_ratio`` times.
-        self.newton_ratio = 0.5
+        # 0.8 rather than 0.5 (2026-12-22): 12 % off anthropomorphic solves from rest
+        # (13.2 factorisations instead of 15.2, 12 poses), four-finger ones no slower
+        # (20 cold solves 103 ms median against 107, slider steps 21.9 ms against 22.8)
+        self.newton_ratio = 0.8
         self.chord_ratio = 1.0
         #: ... and at most this many quasi-Newton steps in a row
         self.max_quasi_steps = 10
