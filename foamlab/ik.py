@@ -779,7 +779,8 @@ def _latency(args):
           f"{out['max_s']:.2f}; {out['under_1s']:.0%} under 1 s; error mean {out['mean_mm']:.4f} mm, "
           f"median {out['median_mm']:.4f}, max {out['max_mm']:.4f}")
     if args.out:
-        out["metadata"] = {"train": str(args.train), "test": str(args.test), "hand": train.metadata.get("hand"), "hand_digest": hand.digest(),
+        out["metadata"] = {"train": str(args.train), "test": str(args.test),
+                           "hand": train.metadata.get("hand"), "hand_digest": hand.digest(),
                            "train_digest": _digest(train), "test_digest": _digest(test),
                            "recorded": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), **params}
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

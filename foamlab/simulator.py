@@ -1029,11 +1029,16 @@ class Simulator:
             node_jacobian = self.node_jacobian(res)
         N = self._check_node_jacobian(node_jacobian)
         G = np.zeros((self.hand.n_tendons, self.hand.n_tendons))
-        pulling = self.tendon_stiffness * (res.tendon_lengths - self.contracted_lengths(res.activations))
-        for t in np.nonzero((pulling > 0) & (pulling < self.max_tension))[0]:
+        for t in np.nonzero(self._responsive_tendons(res.tendon_lengths, res.activations))[0]:
             G[t] = self.tendon_stiffness * (self._length_gradient(res.x, t).ravel() @ N)
             G[t, t] += self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]
         return G
+
+    def _responsive_tendons(self, lengths, a) -> np.ndarray:
+        """Which tendons pull with a force that depends on their activation: taut and
+        below their force limit (a slack one, or one at its limit, does not respond)."""
+        pulling = self.tendon_stiffness * (lengths - self.contracted_lengths(a))
+        return (pulling > 0) & (pulling < self.max_tension)
 
     def _check_node_jacobian(self, N):
         N = np.asarray(N, dtype=float)
@@ -1066,13 +1071,8 @@ class Simulator:
         if not self._factor_at(res):
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
-        lc = self.contracted_lengths(a)
-        lengths = self.tendon_lengths(x)
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
-        for t in range(self.hand.n_tendons):
-            # slack, or at its force limit: the force does not depend on l_c there
-            if lengths[t] <= lc[t] or self.tendon_stiffness * (lengths[t] - lc[t]) >= self.max_tension[t]:
-                continue
+        for t in np.nonzero(self._responsive_tendons(self.tendon_lengths(x), a))[0]:
             col = self._length_gradient(x, t)
             rhs[:, t] = -(self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]) * col.ravel()
         return self._factor.solve(rhs) if rhs.shape[1] else rhs
