@@ -405,31 +405,73 @@ def scatter_add(values, target_index, out):
 # parallel loops won ~10 % on an idle 2-core machine but lost 2x as soon as another
 # process (a browser rendering meshcat, a second Dask worker) shared the cores.
 
-@njit(cache=True, nogil=True)
+#: Floating-point freedoms for element_forces: reassociation and fused multiply-adds
+#: (20 % off a gradient), not numba's full fastmath, whose no-NaN/no-inf assumptions
+#: would let LLVM drop the inverted-element test and its +inf energy.
+_KERNEL_MATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@njit(cache=True, nogil=True, fastmath=_KERNEL_MATH)
 def element_forces(x, tets, Dm_inv, vol, mu, lam, grad):
     """Neo-Hookean energy (inf if any element is inverted); adds dE_foam/dx into
-    ``grad`` (n_nodes, 3)."""
-    F = np.empty((3, 3))
-    FinvT = np.empty((3, 3))
-    g = np.empty((4, 3))
-    h = np.empty((4, 3))
-    f_e = np.empty((4, 3))
+    ``grad`` (n_nodes, 3).
+
+    Per element, with C = cof F = J F^-T: the first Piola stress is
+    P = mu F + (lambda ln J - mu) F^-T, and the forces on nodes 1..3 are the columns of
+    V P Dm^-T (node 0 takes minus their sum). Written out in scalars, since this is
+    the solver's most frequent call (every line-search point)."""
     total = 0.0
     for e in range(tets.shape[0]):
-        tet = tets[e]
-        _deformation_gradient(x, tet, Dm_inv[e], F)
-        J = _det3(F)
+        a0 = tets[e, 0]
+        D = Dm_inv[e]
+        x0 = x[a0, 0]
+        d1, d2, d3 = x[tets[e, 1], 0] - x0, x[tets[e, 2], 0] - x0, x[tets[e, 3], 0] - x0
+        F00 = d1 * D[0, 0] + d2 * D[1, 0] + d3 * D[2, 0]
+        F01 = d1 * D[0, 1] + d2 * D[1, 1] + d3 * D[2, 1]
+        F02 = d1 * D[0, 2] + d2 * D[1, 2] + d3 * D[2, 2]
+        x0 = x[a0, 1]
+        d1, d2, d3 = x[tets[e, 1], 1] - x0, x[tets[e, 2], 1] - x0, x[tets[e, 3], 1] - x0
+        F10 = d1 * D[0, 0] + d2 * D[1, 0] + d3 * D[2, 0]
+        F11 = d1 * D[0, 1] + d2 * D[1, 1] + d3 * D[2, 1]
+        F12 = d1 * D[0, 2] + d2 * D[1, 2] + d3 * D[2, 2]
+        x0 = x[a0, 2]
+        d1, d2, d3 = x[tets[e, 1], 2] - x0, x[tets[e, 2], 2] - x0, x[tets[e, 3], 2] - x0
+        F20 = d1 * D[0, 0] + d2 * D[1, 0] + d3 * D[2, 0]
+        F21 = d1 * D[0, 1] + d2 * D[1, 1] + d3 * D[2, 1]
+        F22 = d1 * D[0, 2] + d2 * D[1, 2] + d3 * D[2, 2]
+        C00 = F11 * F22 - F12 * F21
+        C01 = F12 * F20 - F10 * F22
+        C02 = F10 * F21 - F11 * F20
+        J = F00 * C00 + F01 * C01 + F02 * C02
         if J <= 0.0:
             return np.inf
-        _inv_transpose(F, J, FinvT)
+        C10 = F02 * F21 - F01 * F22
+        C11 = F00 * F22 - F02 * F20
+        C12 = F01 * F20 - F00 * F21
+        C20 = F01 * F12 - F02 * F11
+        C21 = F02 * F10 - F00 * F12
+        C22 = F00 * F11 - F01 * F10
         logJ = np.log(J)
         V = vol[e]
-        total += V * _energy_density(F, logJ, mu, lam)
-        _shape_gradients(Dm_inv[e], g)
-        _node_forces(F, FinvT, g, logJ, mu, lam, V, h, f_e)
-        for a in range(4):
-            for i in range(3):
-                grad[tet[a], i] += f_e[a, i]
+        I1 = (F00 * F00 + F01 * F01 + F02 * F02 + F10 * F10 + F11 * F11 + F12 * F12
+              + F20 * F20 + F21 * F21 + F22 * F22)
+        total += V * (0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ)
+        Vm, Vs = V * mu, V * (lam * logJ - mu) / J
+        P00, P01, P02 = Vm * F00 + Vs * C00, Vm * F01 + Vs * C01, Vm * F02 + Vs * C02
+        P10, P11, P12 = Vm * F10 + Vs * C10, Vm * F11 + Vs * C11, Vm * F12 + Vs * C12
+        P20, P21, P22 = Vm * F20 + Vs * C20, Vm * F21 + Vs * C21, Vm * F22 + Vs * C22
+        for b in range(3):
+            D0, D1, D2 = D[b, 0], D[b, 1], D[b, 2]
+            fx = P00 * D0 + P01 * D1 + P02 * D2
+            fy = P10 * D0 + P11 * D1 + P12 * D2
+            fz = P20 * D0 + P21 * D1 + P22 * D2
+            n = tets[e, b + 1]
+            grad[n, 0] += fx
+            grad[n, 1] += fy
+            grad[n, 2] += fz
+            grad[a0, 0] -= fx
+            grad[a0, 1] -= fy
+            grad[a0, 2] -= fz
     return total
 
 
