@@ -296,7 +296,54 @@ class LabPage:
         box = self.page.locator(".widget-slider", has=self.page.locator(".widget-label", has_text=description))
         return box.first.locator(".noUi-handle").first
 
+    def drag_slider(self, description: str, seconds: float = 2.0) -> dict:
+        """Drag a slider's handle to its right end in ``seconds``, as a mouse would (see
+        _PAGE_DRAG). Returns the page times (ms) of the press and release, the moves, and
+        the fraction of the drag the page's main thread was too busy to run a timer."""
+        return self.page.evaluate(_PAGE_DRAG, [description, float(seconds)])
+
     def status_text(self) -> str:
         loc = self.page.locator(".foamlab-status")
         texts = [t for t in loc.all_inner_texts() if t.strip()]
         return texts[-1] if texts else ""
+
+
+# A drag as the page sees a real mouse: Chromium hands a page a mouse's moves once per
+# animation frame (coalesced), so the page gets one move per frame, at the point
+# the mouse has reached by then. Playwright's mouse.move instead waits for each event to
+# be acknowledged, and with WebGL composited in software that ack waits for a frame to
+# be drawn: its moves come at the rate the page draws, not the rate a hand moves a mouse.
+_PAGE_DRAG = """async ([label, seconds]) => {
+  const box = [...document.querySelectorAll('.widget-slider')]
+    .find(s => (s.querySelector('.widget-label') || {}).textContent === label);
+  if (!box) throw new Error(`no slider labelled ${label} on this page`);
+  const handle = box.querySelector('.noUi-handle'), track = box.querySelector('.noUi-target');
+  const h = handle.getBoundingClientRect(), r = track.getBoundingClientRect();
+  const y = h.top + h.height / 2, x0 = h.left + h.width / 2, x1 = r.right;
+  // a mouse gives a page both pointer and mouse events (noUiSlider listens to the latter)
+  const fire = (kind, x, target) => {
+    const at = target || document.elementFromPoint(x, y) || document.documentElement;
+    const init = {bubbles: true, cancelable: true, composed: true, clientX: x, clientY: y, button: 0,
+                  buttons: kind === 'up' ? 0 : 1, view: window};
+    at.dispatchEvent(new PointerEvent('pointer' + kind, {...init, pointerId: 1, pointerType: 'mouse', isPrimary: true}));
+    at.dispatchEvent(new MouseEvent('mouse' + kind, init));
+  };
+  const frame = () => new Promise(done => requestAnimationFrame(done));
+  const now = () => performance.timeOrigin + performance.now();
+  // how much of the drag the page's main thread had no time for a 4 ms timer
+  let late = 0, last = performance.now();
+  const probe = setInterval(() => { const t = performance.now(); late += Math.max(0, t - last - 4); last = t; }, 4);
+  fire('down', x0, handle);
+  const t_start = now();
+  let moves = 0;
+  for (let t = now(); t - t_start < 1e3 * seconds; t = now()) {
+    fire('move', x0 + (x1 - x0) * (t - t_start) / (1e3 * seconds));
+    moves += 1;
+    await frame();
+  }
+  fire('move', x1);
+  const t_release = now();
+  fire('up', x1);
+  clearInterval(probe);
+  return {t_start, t_release, moves: moves + 1, main_thread_busy: late / (t_release - t_start)};
+}"""

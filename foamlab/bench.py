@@ -243,7 +243,7 @@ def browser_figures(presses=20, drag_seconds=2.0):
                 handle = page.slider("finger2_flexor")
                 handle.click()
                 time.sleep(1.0)
-                latencies = []
+                latencies, parts = [], []
                 for k in range(presses):
                     n0 = len(page.frames())
                     t_key = page.now_ms()
@@ -251,30 +251,55 @@ def browser_figures(presses=20, drag_seconds=2.0):
                     deadline = time.monotonic() + 10
                     while len(page.frames()) == n0 and time.monotonic() < deadline:
                         time.sleep(0.002)
-                    latencies.append(page.frames()[-1]["t_drawn"] - t_key)
+                    f = page.frames()[-1]
+                    latencies.append(f["t_drawn"] - t_key)
+                    parts.append((f["t_send"] - t_key, f["t_recv"] - f["t_send"], f["t_drawn"] - f["t_recv"]))
                     time.sleep(0.2)
-                box = handle.bounding_box()
-                track = page.page.locator(".widget-slider", has=page.page.locator(
-                    ".widget-label", has_text="finger2_flexor")).first.locator(".noUi-target").bounding_box()
-                y = box["y"] + box["height"] / 2
-                page.page.mouse.move(box["x"] + box["width"] / 2, y)
-                page.page.mouse.down()
-                n0, t_start = len(page.frames()), page.now_ms()
-                steps = int(drag_seconds * 30)
-                for k in range(1, steps + 1):
-                    page.page.mouse.move(track["x"] + track["width"] * k / steps, y)
-                    time.sleep(drag_seconds / steps)
-                t_release = page.now_ms()
-                page.page.mouse.up()
+                n0 = len(page.frames())
+                drag = page.drag_slider("finger2_flexor", drag_seconds)
                 time.sleep(2.0)
-                frames = page.frames()[n0:]
+                page_drag = _drag_figures(page.frames()[n0:], drag)
+                time.sleep(1.0)
+                n0 = len(page.frames())
+                drag = _playwright_drag(page, handle, drag_seconds)
+                time.sleep(2.0)
+                playwright_drag = _drag_figures(page.frames()[n0:], drag)
             finally:
                 page.close()
-    during = [f for f in frames if f["t_drawn"] <= t_release]
     return {"browser_key_to_frame_ms": float(np.median(latencies)),
             "browser_key_to_frame_p90_ms": float(np.percentile(latencies, 90)),
-            "browser_drag_poses_per_second": len(during) / ((t_release - t_start) / 1e3),
-            "browser_drag_release_to_last_frame_ms": max(0.0, frames[-1]["t_drawn"] - t_release) if frames else None}
+            # where a key press's time goes: to the pose sent by the kernel (the slider's
+            # message, the solve), on the wire, and from arrival to drawn
+            **dict(zip(["browser_key_to_send_ms", "browser_send_to_receive_ms", "browser_receive_to_drawn_ms"],
+                       np.median(parts, axis=0).tolist())),
+            **{f"browser_drag_{k}": v for k, v in page_drag.items()},
+            **{f"browser_playwright_drag_{k}": v for k, v in playwright_drag.items()}}
+
+
+def _playwright_drag(page, handle, seconds):
+    """The same drag back to 0 with Playwright's mouse (30 moves a second, each waited for)."""
+    box = handle.bounding_box()
+    track = page.page.locator(".widget-slider", has=page.page.locator(
+        ".widget-label", has_text="finger2_flexor")).first.locator(".noUi-target").bounding_box()
+    y = box["y"] + box["height"] / 2
+    page.page.mouse.move(box["x"] + box["width"] / 2, y)
+    page.page.mouse.down()
+    t_start = page.now_ms()
+    steps = int(seconds * 30)
+    for k in range(1, steps + 1):
+        page.page.mouse.move(track["x"] + track["width"] * (1 - k / steps), y)
+        time.sleep(seconds / steps)
+    t_release = page.now_ms()
+    page.page.mouse.up()
+    return {"t_start": t_start, "t_release": t_release, "moves": steps}
+
+
+def _drag_figures(frames, drag):
+    during = [f for f in frames if f["t_drawn"] <= drag["t_release"]]
+    seconds = (drag["t_release"] - drag["t_start"]) / 1e3
+    return {"poses_per_second": len(during) / seconds, "moves_per_second": drag["moves"] / seconds,
+            **({"main_thread_busy": drag["main_thread_busy"]} if "main_thread_busy" in drag else {}),
+            "release_to_last_frame_ms": max(0.0, frames[-1]["t_drawn"] - drag["t_release"]) if frames else None}
 
 
 def main(argv=None):
@@ -324,9 +349,16 @@ def main(argv=None):
           f"= {r['view_bytes_per_surface_vertex']:.1f} bytes per surface vertex ({r['view_surface_vertices']})")
     if args.browser:
         print(f"browser (JupyterLab, headless Chromium): key press -> pose drawn {r['browser_key_to_frame_ms']:.0f} ms "
-              f"median ({r['browser_key_to_frame_p90_ms']:.0f} ms p90); 2 s drag: "
-              f"{r['browser_drag_poses_per_second']:.1f} poses drawn per second, last pose "
-              f"{r['browser_drag_release_to_last_frame_ms']:.0f} ms after release")
+              f"median ({r['browser_key_to_frame_p90_ms']:.0f} ms p90; key -> pose sent "
+              f"{r['browser_key_to_send_ms']:.0f} ms, sent -> received {r['browser_send_to_receive_ms']:.0f} ms, "
+              f"received -> drawn {r['browser_receive_to_drawn_ms']:.0f} ms); 2 s drag: "
+              f"{r['browser_drag_poses_per_second']:.1f} poses drawn per second "
+              f"({r['browser_drag_moves_per_second']:.0f} pointer moves a second, one per frame; the page's "
+              f"main thread busy {100 * r['browser_drag_main_thread_busy']:.0f} % of the time), last pose "
+              f"{r['browser_drag_release_to_last_frame_ms']:.0f} ms after release; with Playwright's "
+              f"mouse ({r['browser_playwright_drag_moves_per_second']:.0f} moves a second, each waited for): "
+              f"{r['browser_playwright_drag_poses_per_second']:.1f} poses per second, last "
+              f"{r['browser_playwright_drag_release_to_last_frame_ms']:.0f} ms after release")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(r, f, indent=1)

@@ -64,6 +64,19 @@ def test_notebook_03_run_all_then_slider_and_click(lab, tmp_path):
         shot2 = page.view_screenshot(tmp_path / "view2.png")
         assert np.asarray(Image.open(shot2)).tobytes() != np.asarray(Image.open(shot)).tobytes()
 
+        # a drag across a slider, one move per frame as a mouse's reach the page: the view
+        # follows while it goes (poses drawn before the release) and ends at the maximum
+        n_frames = len(page.frames())
+        drag = page.drag_slider("finger3_flexor", seconds=1.0)
+        deadline = time.time() + 20
+        while time.time() < deadline and page.frames()[-1]["t_drawn"] < drag["t_release"]:
+            time.sleep(0.1)
+        during = [f for f in page.frames()[n_frames:] if f["t_drawn"] <= drag["t_release"]]
+        assert len(during) >= 3, f"{len(during)} poses drawn during a 1 s drag of {drag['moves']} moves"
+        _wait_starting(page.status_text, "converged")
+        box = page.page.locator(".widget-slider", has=page.page.locator(".widget-label", has_text="finger3_flexor"))
+        assert box.first.locator(".widget-readout").inner_text().strip() == "1.00"
+
         # a click on a fingertip selects that fingertip's node
         hand = foamlab.hands.four_finger()
         tip_nodes = hand.fingertips["finger2"]
