@@ -261,7 +261,7 @@ def browser_figures(presses=20, drag_seconds=2.0):
                 page_drag = _drag_figures(page.frames()[n0:], drag)
                 time.sleep(1.0)
                 n0 = len(page.frames())
-                drag = _playwright_drag(page, handle, drag_seconds)
+                drag = _playwright_drag(page, "finger2_flexor", drag_seconds)
                 time.sleep(2.0)
                 playwright_drag = _drag_figures(page.frames()[n0:], drag)
             finally:
@@ -276,11 +276,11 @@ def browser_figures(presses=20, drag_seconds=2.0):
             **{f"browser_playwright_drag_{k}": v for k, v in playwright_drag.items()}}
 
 
-def _playwright_drag(page, handle, seconds):
+def _playwright_drag(page, description, seconds):
     """The same drag back to 0 with Playwright's mouse (30 moves a second, each waited for)."""
-    box = handle.bounding_box()
+    box = page.slider(description).bounding_box()
     track = page.page.locator(".widget-slider", has=page.page.locator(
-        ".widget-label", has_text="finger2_flexor")).first.locator(".noUi-target").bounding_box()
+        ".widget-label", has_text=description)).first.locator(".noUi-target").bounding_box()
     y = box["y"] + box["height"] / 2
     page.page.mouse.move(box["x"] + box["width"] / 2, y)
     page.page.mouse.down()

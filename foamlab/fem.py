@@ -97,19 +97,6 @@ def _energy_density(F, logJ, mu, lam):
     return 0.5 * mu * (I1 - 3.0) - mu * logJ + 0.5 * lam * logJ * logJ
 
 
-@njit(cache=True, inline="always")
-def _node_forces(F, FinvT, g, logJ, mu, lam, V, h, out):
-    """Element forces V P g_a into out (4, 3), and h_a = F^-T g_a into h.
-    P = mu (F - F^-T) + lambda ln J F^-T, so P g_a = mu F g_a + (lambda ln J - mu) h_a."""
-    s_ = lam * logJ - mu
-    for a in range(4):
-        for i in range(3):
-            ha = FinvT[i, 0] * g[a, 0] + FinvT[i, 1] * g[a, 1] + FinvT[i, 2] * g[a, 2]
-            fa = F[i, 0] * g[a, 0] + F[i, 1] * g[a, 1] + F[i, 2] * g[a, 2]
-            h[a, i] = ha
-            out[a, i] = V * (mu * fa + s_ * ha)
-
-
 @njit(cache=True, nogil=True)
 def elastic_energy(x, tets, Dm_inv, vol, mu, lam):
     """Total Neo-Hookean energy, or +inf if any element is inverted (J <= 0)."""

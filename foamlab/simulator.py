@@ -847,7 +847,8 @@ class Simulator:
 
     def _axial_springs(self, lengths, a) -> np.ndarray:
         """Which tendons add their axial stiffness k dl/dx dl/dx^T to the Hessian: the
-        taut ones below their force limit."""
+        taut ones below their force limit. These are also the ones whose force depends on
+        their activation (the sensitivities' right-hand sides)."""
         stretch = lengths - self.contracted_lengths(a)
         return (stretch > 0) & (self.tendon_stiffness * stretch < self.max_tension)
 
@@ -1029,16 +1030,10 @@ class Simulator:
             node_jacobian = self.node_jacobian(res)
         N = self._check_node_jacobian(node_jacobian)
         G = np.zeros((self.hand.n_tendons, self.hand.n_tendons))
-        for t in np.nonzero(self._responsive_tendons(res.tendon_lengths, res.activations))[0]:
+        for t in np.nonzero(self._axial_springs(res.tendon_lengths, res.activations))[0]:
             G[t] = self.tendon_stiffness * (self._length_gradient(res.x, t).ravel() @ N)
             G[t, t] += self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]
         return G
-
-    def _responsive_tendons(self, lengths, a) -> np.ndarray:
-        """Which tendons pull with a force that depends on their activation: taut and
-        below their force limit (a slack one, or one at its limit, does not respond)."""
-        pulling = self.tendon_stiffness * (lengths - self.contracted_lengths(a))
-        return (pulling > 0) & (pulling < self.max_tension)
 
     def _check_node_jacobian(self, N):
         N = np.asarray(N, dtype=float)
@@ -1072,7 +1067,7 @@ class Simulator:
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
         rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
-        for t in np.nonzero(self._responsive_tendons(self.tendon_lengths(x), a))[0]:
+        for t in np.nonzero(self._axial_springs(self.tendon_lengths(x), a))[0]:
             col = self._length_gradient(x, t)
             rhs[:, t] = -(self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]) * col.ravel()
         return self._factor.solve(rhs) if rhs.shape[1] else rhs
