@@ -291,10 +291,18 @@ class LabPage:
             const r = v.viewer.renderer.domElement.getBoundingClientRect();
             return [r.left + (w.x + 1) / 2 * r.width, r.top + (1 - w.y) / 2 * r.height]; }""", [k, list(point)])
 
+    def slider_box(self, description: str):
+        """The ipywidgets slider with that description (its label, track, handle, readout)."""
+        return self.page.locator(".widget-slider",
+                                 has=self.page.locator(".widget-label", has_text=description)).first
+
     def slider(self, description: str):
         """The handle of the ipywidgets slider with that description."""
-        box = self.page.locator(".widget-slider", has=self.page.locator(".widget-label", has_text=description))
-        return box.first.locator(".noUi-handle").first
+        return self.slider_box(description).locator(".noUi-handle").first
+
+    def slider_readout(self, description: str) -> str:
+        """The value that slider shows, as text."""
+        return self.slider_box(description).locator(".widget-readout").inner_text().strip()
 
     def drag_slider(self, description: str, seconds: float = 2.0) -> dict:
         """Drag a slider's handle to its right end in ``seconds``, as a mouse would (see

@@ -279,8 +279,7 @@ def browser_figures(presses=20, drag_seconds=2.0):
 def _playwright_drag(page, description, seconds):
     """The same drag back to 0 with Playwright's mouse (30 moves a second, each waited for)."""
     box = page.slider(description).bounding_box()
-    track = page.page.locator(".widget-slider", has=page.page.locator(
-        ".widget-label", has_text=description)).first.locator(".noUi-target").bounding_box()
+    track = page.slider_box(description).locator(".noUi-target").bounding_box()
     y = box["y"] + box["height"] / 2
     page.page.mouse.move(box["x"] + box["width"] / 2, y)
     page.page.mouse.down()

@@ -74,8 +74,7 @@ def test_notebook_03_run_all_then_slider_and_click(lab, tmp_path):
         during = [f for f in page.frames()[n_frames:] if f["t_drawn"] <= drag["t_release"]]
         assert len(during) >= 3, f"{len(during)} poses drawn during a 1 s drag of {drag['moves']} moves"
         _wait_starting(page.status_text, "converged")
-        box = page.page.locator(".widget-slider", has=page.page.locator(".widget-label", has_text="finger3_flexor"))
-        assert box.first.locator(".widget-readout").inner_text().strip() == "1.00"
+        assert page.slider_readout("finger3_flexor") == "1.00"
 
         # a click on a fingertip selects that fingertip's node
         hand = foamlab.hands.four_finger()
@@ -237,9 +236,7 @@ def test_studio_click_adds_a_via_point_drag_moves_it_undo_restores(lab):
                     page.screen_of(tip1 + [-0.012, 0, -0.004], k=studio_view))
         reached = _wait_edit_starting(page, "reach: this routing ", timeout=30)
         assert "closest is" in reached, reached
-        flexor = page.page.locator(".widget-slider", has=page.page.locator(".widget-label",
-                                                                          has_text="finger1_flexor"))
-        assert float(flexor.first.locator(".widget-readout").inner_text()) > 0.05, "the flexor pulls"
+        assert float(page.slider_readout("finger1_flexor")) > 0.05, "the flexor pulls"
         assert page.errors() == []
     finally:
         page.close()
