@@ -164,6 +164,8 @@ class TendonPanel:
     def __init__(self, simulator, scene=None, *, step: float = 0.01):
         import ipywidgets as w
 
+        if isinstance(step, bool) or not isinstance(step, (int, float)) or not 0 < step <= 1:
+            raise ValueError(f"step must be an activation step in (0, 1], got {step!r}")
         self.hand = simulator.hand
         self.scene = scene
         self.message = "ready"

@@ -111,9 +111,13 @@ class HandScene:
             x, tensions = state.x, state.tendon_tensions if tensions is None else tensions
         else:
             x = state
-        x = np.asarray(x, dtype=float)
+        try:
+            x = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            x = np.empty(0)
         if x.shape != (self.hand.n_nodes, 3):
-            raise ValueError(f"positions must be ({self.hand.n_nodes}, 3), got {x.shape}")
+            raise ValueError(f"a pose is a SolveResult or node positions ({self.hand.n_nodes}, 3) in m, "
+                             f"got {type(state).__name__}" + (f" of shape {x.shape}" if isinstance(state, (np.ndarray, list, tuple)) else ""))
         if not np.all(np.isfinite(x)):
             raise ValueError("positions contain NaN or infinity")
         tensions = np.zeros(self.hand.n_tendons) if tensions is None else np.asarray(tensions, float)

@@ -149,3 +149,9 @@ def test_bad_input(four_finger, four_finger_sim, tmp_path, panel):
         save_html(rec.keyframes(), four_finger_sim, HandScene(four_finger), tmp_path / "m.json")
     with pytest.raises(ValueError, match="tolerance"):
         thin(kf, -1)
+
+
+@pytest.mark.parametrize("step", [0, -0.1, 1.5, "0.1", True])
+def test_tendon_panel_refuses_a_slider_step_that_is_no_activation_step(four_finger_sim, step):
+    with pytest.raises(ValueError, match=r"step must be an activation step in \(0, 1\]"):
+        TendonPanel(four_finger_sim, step=step)

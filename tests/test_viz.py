@@ -58,8 +58,10 @@ def test_tension_colours():
 
 def test_bad_input_is_reported(four_finger):
     scene = HandScene(four_finger)
-    with pytest.raises(ValueError, match="positions"):
+    with pytest.raises(ValueError, match=r"node positions \(1001, 3\) in m, got ndarray of shape \(3, 3\)"):
         scene.update(np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="a pose is a SolveResult or node positions .* got NoneType$"):
+        scene.update(None)
     with pytest.raises(ValueError, match="tensions"):
         scene.update(four_finger.nodes, tensions=[1.0])
     with pytest.raises(ValueError, match="meshcat server"):
