@@ -208,6 +208,10 @@ class Routing:
     def from_hand(cls, hand) -> "Routing":
         """The hand's routing: its own if it has one, else its node paths as via points
         on those nodes (straight segments, no patch): the same tendons exactly."""
+        from .hand import Hand
+
+        if not isinstance(hand, Hand):
+            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         if getattr(hand, "routing", None) is not None:
             return hand.routing.copy()
         r = cls(hand.nodes, hand.faces, hand.tets)

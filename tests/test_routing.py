@@ -271,3 +271,8 @@ def test_copy_tendon_rotates_and_refuses_a_reflection(four_finger):
     assert np.all(r.positions("finger2_flexor_copy")[:3, 1] > 0.015), "on finger 2 (at +y)"
     with pytest.raises(ValueError, match="rotation matrix"):
         r.copy_tendon("finger1_flexor", "mirror", np.zeros(3), np.diag([1.0, 1.0, -1.0]))
+
+
+def test_from_hand_refuses_what_is_no_hand():
+    with pytest.raises(ValueError, match="hand must be a foamlab.Hand, got NoneType"):
+        Routing.from_hand(None)
