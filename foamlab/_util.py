@@ -1,5 +1,6 @@
 """Small shared helpers: self-describing JSON files (saved atomically, read with
-messages that name the file and say what to do), a fixed-rate pacer, a number check."""
+messages that name the file and say what to do), a fixed-rate pacer, a number check, and
+widget callbacks that say when they fail."""
 from __future__ import annotations
 
 import json
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive"]
+__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "widget_action"]
 
 
 def positive(value, name: str, unit: str) -> float:
@@ -24,6 +25,27 @@ def positive(value, name: str, unit: str) -> float:
     if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{name} must be a positive number ({unit}), got {value!r}")
     return x
+
+
+def widget_action(action, report):
+    """A widget callback that runs ``action(*args)`` and hands any failure to
+    ``report(text)`` (the widget's status line): ipywidgets would otherwise send the
+    traceback to JupyterLab's log console, where nobody at the bench sees it.
+
+    Example
+    -------
+    >>> said = []
+    >>> run = widget_action(lambda _: 1 / 0, said.append)
+    >>> run(None)
+    >>> said
+    ['could not do that: ZeroDivisionError: division by zero']
+    """
+    def run(*args):
+        try:
+            action(*args)
+        except Exception as err:
+            report(f"could not do that: {type(err).__name__}: {err}")
+    return run
 
 
 @contextmanager

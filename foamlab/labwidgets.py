@@ -3,7 +3,11 @@ keyframe editor and a loop-rate display. Each works with or without hardware and
 be driven from code (set ``.value``, call ``.click()``), which the tests do."""
 from __future__ import annotations
 
+import html
+
 import numpy as np
+
+from ._util import widget_action
 
 __all__ = ["TendonCalibrationPanel", "KeyframeEditor", "LoopMonitor"]
 
@@ -27,10 +31,12 @@ class TendonCalibrationPanel:
         self.mark_full = w.Button(description="mark full")
         self.save = w.Button(description="save", disabled=True)
         self.status = w.HTML()
-        self.position.observe(lambda ch: servos.jog(self.tendon.value, ch["new"]), names="value")
-        self.mark_slack.on_click(lambda _: self._mark(self.slack))
-        self.mark_full.on_click(lambda _: self._mark(self.full))
-        self.save.on_click(lambda _: self._save())
+        self.message = ""
+        self.position.observe(widget_action(lambda ch: servos.jog(self.tendon.value, ch["new"]), self._error),
+                              names="value")
+        self.mark_slack.on_click(widget_action(lambda _: self._mark(self.slack), self._error))
+        self.mark_full.on_click(widget_action(lambda _: self._mark(self.full), self._error))
+        self.save.on_click(widget_action(lambda _: self._save(), self._error))
         self.widget = w.VBox([w.HBox([self.tendon, self.position]),
                               w.HBox([self.mark_slack, self.mark_full, self.save]), self.status])
         self.calibration = None
@@ -40,26 +46,38 @@ class TendonCalibrationPanel:
         which[self.tendon.value] = int(self.position.value)
         self._show()
 
-    def _show(self):
+    def _show(self, note="", error=False):
         done = all(s is not None and f is not None for s, f in zip(self.slack, self.full))
         self.save.disabled = not done
         rows = "".join(f"<tr><td>{n}</td><td>{s if s is not None else '-'}</td><td>{f if f is not None else '-'}"
                        f"</td></tr>" for n, s, f in zip(self.names, self.slack, self.full))
-        self.status.value = f"<table><tr><th>tendon</th><th>slack</th><th>full</th></tr>{rows}</table>"
+        self.message = note
+        colour = "#a00" if error else "#333"
+        self.status.value = (f"<table><tr><th>tendon</th><th>slack</th><th>full</th></tr>{rows}</table>"
+                             + (f'<p style="color:{colour}">{html.escape(note)}</p>' if note else ""))
+
+    def _error(self, text):
+        self._show(text, error=True)
 
     def _save(self):
         from .hardware import TendonCalibration
 
         bad = [n for n, s, f in zip(self.names, self.slack, self.full) if s == f]
         if bad:
-            self.status.value += f"<b>slack and full are equal for {bad}: move them apart</b>"
+            self._error(f"slack and full are equal for {bad}: move them apart")
             return
         self.calibration = TendonCalibration(self.slack, self.full, self.names, self.servos.units)
         self.servos.calibration = self.calibration
-        if self.path is not None:
-            self.calibration.save(self.path)
-        self.servos.release()
-        self.status.value += f"<p>saved{' to ' + str(self.path) if self.path else ''}; tendons released</p>"
+        try:
+            if self.path is not None:
+                self.calibration.save(self.path)
+        except OSError as err:
+            self._error(f"could not save to {self.path}: {err}. The calibration is kept: "
+                        f"panel.calibration.save(path) writes it elsewhere. Tendons released.")
+            return
+        finally:
+            self.servos.release()           # slack, whether or not the file was written
+        self._show(f"saved{' to ' + str(self.path) if self.path else ''}; tendons released")
 
 
 class KeyframeEditor:
@@ -79,8 +97,8 @@ class KeyframeEditor:
         self.table = w.HTML()
         self.keyframes = None
         self._Keyframes, self._preview = Keyframes, preview
-        self.add.on_click(lambda _: self._add())
-        self.show.on_click(lambda _: self._preview and self.keyframes and self._preview(self.keyframes))
+        self.add.on_click(widget_action(lambda _: self._add(), self._error))
+        self.show.on_click(widget_action(lambda _: self._show_motion(), self._error))
         self.widget = w.VBox([w.GridBox(self.sliders, layout=w.Layout(grid_template_columns="repeat(2, 1fr)")),
                               w.HBox([self.time, self.add, self.show]), self.table])
 
@@ -92,11 +110,26 @@ class KeyframeEditor:
             else:
                 self.keyframes.add(self.time.value, a)
         except ValueError as err:
-            self.table.value = f"<b>{err}</b>"
+            self._error(str(err))
             return
-        self.table.value = "<br>".join(f"t = {t:.2f} s: " + ", ".join(f"{v:.2f}" for v in row)
-                                       for t, row in zip(self.keyframes.times, self.keyframes.activations))
+        self._list()
         self.time.value = float(self.time.value) + 1.0
+
+    def _show_motion(self):
+        if self.keyframes is None:
+            self._error("no keyframes yet: add one first")
+        elif self._preview is not None:
+            self._preview(self.keyframes)
+
+    def _list(self, note=""):
+        rows = [] if self.keyframes is None else [
+            f"t = {t:.2f} s: " + ", ".join(f"{v:.2f}" for v in row)
+            for t, row in zip(self.keyframes.times, self.keyframes.activations)]
+        self.table.value = "<br>".join(rows) + note
+
+    def _error(self, text):
+        # the keyframes so far stay listed: an error never hides what was added
+        self._list(f'<p style="color:#a00">{html.escape(text)}</p>')
 
 
 class LoopMonitor:

@@ -26,13 +26,14 @@ Example
 """
 from __future__ import annotations
 
+import html
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ._util import positive, replacing
+from ._util import positive, replacing, widget_action
 from .keyframes import Keyframes
 
 __all__ = ["Recorder", "thin", "frames", "play", "save_html"]
@@ -211,14 +212,11 @@ class Recorder:
         def show(*_):
             count.value = f"{len(self)} poses, {self.times[-1] if self.times else 0:.1f} s"
 
+        def failed(text):
+            count.value = f'<span style="color:#a00">{html.escape(text)}</span>'
+
         def doing(action):
-            def run(*args):
-                try:
-                    action(*args)
-                    show()
-                except ValueError as err:           # said on the line, not lost in a log
-                    count.value = f'<span style="color:#a00">{err}</span>'
-            return run
+            return widget_action(lambda *args: (action(*args), show()), failed)
 
         snap.on_click(doing(lambda _: self.snapshot(panel)))
         clear.on_click(doing(lambda _: self.clear()))

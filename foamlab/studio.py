@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._util import widget_action
 from .anatomy import finger_frames, frame_map
 from .hand import Hand
 from .live import LiveSolver
@@ -593,10 +594,7 @@ class RoutingStudio:
 
     def _ui(self, action, *args) -> None:
         """Run a widget action; a failure goes to the status line, never silently."""
-        try:
-            action(*args)
-        except Exception as err:
-            self._say(f"could not do that: {type(err).__name__}: {err}", error=True)
+        widget_action(action, lambda text: self._say(text, error=True))(*args)
 
     def _edited(self, text: str, error: bool = False) -> None:
         self.edit_line.value = text
