@@ -318,6 +318,9 @@ def main(argv=None):
                         help="also time slider -> pixels in JupyterLab in headless Chromium (about a minute)")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
+    for name, least in (("solves", 1), ("steps", 1), ("baseline", 1), ("dataset", 0)):
+        if getattr(args, name) < least:
+            parser.error(f"--{name} must be a whole number >= {least}, got {getattr(args, name)}")
     if args.quick:
         args.solves, args.steps, args.baseline, args.dataset = 3, 5, 1, min(args.dataset, 60)
     r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver,

@@ -231,3 +231,13 @@ def test_a_force_limit_is_stored_with_the_datasets_hand(tmp_path):
     res = sim.solve(again.activations[0])
     np.testing.assert_allclose(res.fingertips.ravel(), again.fingertips[0], atol=1e-6)
     assert res.tendon_tensions.max() <= 12.0 + 1e-9
+
+
+@pytest.mark.parametrize("args, says", [(["--steps", "0"], "--steps must be a whole number >= 1, got 0"),
+                                        (["--dataset", "-1"], "--dataset must be a whole number >= 0, got -1")])
+def test_benchmark_refuses_counts_it_cannot_time(args, says, capsys):
+    from foamlab import bench
+
+    with pytest.raises(SystemExit):
+        bench.main(args)
+    assert says in capsys.readouterr().err
