@@ -178,11 +178,11 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 4e-7, min_ratio:
     the set of surface nodes within 4 mm of its finger's distal end
     (:func:`foamlab.hands.assemble`). ``shape``: the surface to mesh, if already made (by
     ``surface(edge_length)``, through :func:`foamlab.hands.reproducible_surface`)."""
-    from .hands import assemble, reproducible_surface
+    from .hands import SHIPPED_PATCH_MODEL, assemble, reproducible_surface
 
     if shape is None:
         shape = reproducible_surface("anthropomorphic", surface(edge_length))   # the shipped bits, if the same
-    return assemble("anthropomorphic", shape, _frames(), _route,
+    return assemble("anthropomorphic", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
                     max_volume=max_volume, min_ratio=min_ratio, built_by="foamlab.anthropomorphic.build",
                     description="Five-finger anthropomorphic foam hand with an opposable thumb "
                                 "(procedural stand-in for the scanned hand of Schlagenhauf et al. "

@@ -164,8 +164,17 @@ def build_four_finger(max_volume: float = 2e-7, edge_length: float = 0.03, open_
                                                         for n, (dx, dy) in FINGER_DIRECTIONS.items()}})
 
 
+#: the patch model the shipped anthropomorphic hand, gripper and three-finger hand were
+#: built with, and their recorded results made with: "offset" (foamlab.routing says why it
+#: is wrong). Their builders keep it so that the hand files and the results recorded from them
+#: (datasets, the anthropomorphic Fig. 9, policies) stay reproducible until they are re-recorded
+#: with "affine"; Routing.with_patch_model("affine") gives the corrected hand now.
+SHIPPED_PATCH_MODEL = "offset"
+
+
 def assemble(name, surface, fingers, route, *, max_volume, min_ratio=1.5, min_dihedral=12.0,
-             tip_radius=None, tip_points=None, description="", built_by="", **metadata) -> Hand:
+             tip_radius=None, tip_points=None, description="", built_by="", patch_model="affine",
+             **metadata) -> Hand:
     """A procedural hand from its surface: TetGen mesh, the wrist or base face (z = 0)
     pinned, fingertips, and a routing designed on the skin.
 
@@ -174,8 +183,9 @@ def assemble(name, surface, fingers, route, *, max_volume, min_ratio=1.5, min_di
     axis and within 15 mm of it (or, with ``tip_radius``, within that distance of that
     point, or of ``tip_points[name]``); the axes and palm sides go into the hand file as its
     finger frames (:mod:`foamlab.anatomy`). ``route(routing)`` adds the tendons to an
-    empty :class:`foamlab.routing.Routing` of the mesh. How the anthropomorphic hand,
-    the gripper and the three-finger hand are built."""
+    empty :class:`foamlab.routing.Routing` of the mesh (with ``patch_model``, see
+    :mod:`foamlab.routing`). How the anthropomorphic hand, the gripper and the three-finger
+    hand are built."""
     from .routing import Routing
 
     import warnings
@@ -202,7 +212,7 @@ def assemble(name, surface, fingers, route, *, max_volume, min_ratio=1.5, min_di
         if tips[finger].size == 0:
             raise ValueError(f"no surface node near the tip of {finger} (check its base, axis and length)")
     bare = Hand.from_arrays(nodes, tets, pins=pins, tendons={"_": pins[:2]}, fingertips=tips)
-    routing = Routing(bare.nodes, bare.faces, bare.tets)
+    routing = Routing(bare.nodes, bare.faces, bare.tets, patch_model=patch_model)
     route(routing)
     frames = {f: {"axis": [float(v) for v in axis], "palm": [float(v) for v in palm]}
               for f, (_base, axis, palm, _length) in fingers.items()}

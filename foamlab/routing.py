@@ -13,10 +13,20 @@ combination y = sum_j w_j x_j + c of node positions, and the tendon's tension re
 nodes through the same weights (energy-consistent; :mod:`foamlab.fem`). A via point on the
 surface uses its triangle's barycentric weights (c = 0), one under the skin the weights of the
 tetrahedron that holds it. With a ``patch_radius`` a via point spreads its load over the
-surface nodes within that radius (smooth weights w_j ~ (1 - (d_j / r)^2)^2, normalised; c
-keeps its rest position on the surface): a tendon that pulls on single nodes is a point load
-on a continuum and its effect does not converge as the mesh is refined; a patch of a fixed
-physical size does. The paper's node-bound tendon is the special case of a via point on a
+surface nodes within that radius: smooth weights w_j ~ (1 - (d_j / r)^2)^2, corrected by
+the least change that keeps them non-negative and makes them reproduce the via point's rest
+position (the *affine* patch model: weights summing to one, c ~ 1e-10 m, so the point moves
+with the skin under any rigid motion). A tendon that pulls on single nodes is a point load on a continuum and its
+effect does not converge as the mesh is refined; a patch of a fixed physical size does.
+
+Routings saved before 2026-12-22 use the *offset* patch model: the normalised smooth weights
+and a constant c that puts the point back on the skin at rest. That c is fixed in space, so it
+does not turn with the finger: a 1-3 mm offset on a finger curled by 90 degrees moves its via
+point by about as much against the skin, as much as a 5 % contraction shortens a tendon. On
+the shipped anthropomorphic hand at full activation its fingertips then lie 32 mm (mean) from
+those of the same tendons without patches; with affine patches 0.12 mm. Such files load with
+the model they were made with (their recorded results stay reproducible);
+:meth:`Routing.with_patch_model` converts. The paper's node-bound tendon is the special case of a via point on a
 node (:meth:`Routing.from_hand`).
 """
 from __future__ import annotations
@@ -29,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ["ViaPoint", "TendonRoute", "Routing", "Embedding", "SEGMENT_KINDS", "DEFAULT_SPACING",
-           "DEFAULT_PATCH_RADIUS"]
+           "DEFAULT_PATCH_RADIUS", "PATCH_MODELS"]
 
 SEGMENT_KINDS = ("straight", "geodesic")
 #: two consecutive via points must be at least this far apart (m)
@@ -37,6 +47,9 @@ DEFAULT_SPACING = 1.0e-3
 #: new tendons spread each via point's pull over the skin within this radius (m); 0 binds
 #: a via point to its triangle only (Routing.from_hand keeps node-bound tendons as they were)
 DEFAULT_PATCH_RADIUS = 3.0e-3
+#: how a patch binds its via point (module docstring): "affine" (weights that reproduce the
+#: point; objective) or "offset" (routings saved before 2026-12-22: a rest offset fixed in space)
+PATCH_MODELS = ("affine", "offset")
 
 
 def _point(value, what) -> np.ndarray:
@@ -182,16 +195,21 @@ class Routing:
     False
     """
 
-    def __init__(self, nodes, faces, tets, tendons=None, *, spacing: float = DEFAULT_SPACING):
+    def __init__(self, nodes, faces, tets, tendons=None, *, spacing: float = DEFAULT_SPACING,
+                 patch_model: str = "affine"):
+        if patch_model not in PATCH_MODELS:
+            raise ValueError(f"patch_model must be one of {PATCH_MODELS}, got {patch_model!r}")
         self.nodes = np.asarray(nodes, float)
         self.faces = np.asarray(faces, np.int64)
         self.tets = np.asarray(tets, np.int64)
         self.spacing = float(spacing)
+        self.patch_model = patch_model
         self._tendons: dict = {}
         self._undo, self._redo = [], []
         self._surface = None
         self._geodesic = None
         self._gap_cache: dict = {}          # straight segment (a pair of ViaPoints) -> gap (m)
+        self._patch_cache: dict = {}        # (ViaPoint, radius) -> affine patch (an edit re-embeds all)
         for name, route in (tendons or {}).items():
             self._check_route(name, route)
             self._tendons[name] = route
@@ -249,7 +267,7 @@ class Routing:
                 nodes, faces, tets = target
             except (TypeError, ValueError):
                 raise ValueError("transfer to a Hand or to (nodes, faces, tets) of another mesh") from None
-        moved = Routing(nodes, faces, tets, spacing=self.spacing)
+        moved = Routing(nodes, faces, tets, spacing=self.spacing, patch_model=self.patch_model)
         for name, route in self._tendons.items():
             on_skin = [np.asarray(v.bary) @ self.nodes[self.faces[v.face]] for v in route.via]
             via = [moved.via_point(p, v.depth) for p, v in zip(on_skin, route.via)]
@@ -259,8 +277,26 @@ class Routing:
         return moved
 
     def copy(self) -> "Routing":
-        twin = Routing(self.nodes, self.faces, self.tets, spacing=self.spacing)
+        twin = Routing(self.nodes, self.faces, self.tets, spacing=self.spacing, patch_model=self.patch_model)
         twin._tendons = copy.deepcopy(self._tendons)
+        twin._patch_cache = self._patch_cache            # the same mesh: the same patches
+        return twin
+
+    def with_patch_model(self, patch_model: str) -> "Routing":
+        """A copy whose patches bind their via points by ``patch_model`` (:data:`PATCH_MODELS`;
+        the module docstring says why "affine" is right and "offset" is kept).
+
+        Example
+        -------
+        >>> import foamlab
+        >>> legacy = foamlab.hands.anthropomorphic().routing
+        >>> legacy.patch_model, legacy.with_patch_model("affine").patch_model
+        ('offset', 'affine')
+        """
+        twin = self.copy()
+        if patch_model not in PATCH_MODELS:
+            raise ValueError(f"patch_model must be one of {PATCH_MODELS}, got {patch_model!r}")
+        twin.patch_model = patch_model
         return twin
 
     @property
@@ -552,7 +588,12 @@ class Routing:
 
     # ------------------------------------------------------------- storage
     def to_dict(self) -> dict:
-        return {"spacing": self.spacing, "tendons": {n: r.to_dict() for n, r in self._tendons.items()}}
+        doc = {"spacing": self.spacing, "tendons": {n: r.to_dict() for n, r in self._tendons.items()}}
+        if self.patch_model != "offset":
+            # no key means "offset" (files before the key): their contents, digests and
+            # recorded results stay as they were
+            doc["patch_model"] = self.patch_model
+        return doc
 
     @classmethod
     def from_dict(cls, doc: dict, nodes, faces, tets) -> "Routing":
@@ -564,7 +605,12 @@ class Routing:
                        for name, r in doc["tendons"].items()}
         except (KeyError, TypeError, ValueError) as err:
             raise ValueError(f"the routing is damaged ({type(err).__name__}: {err}); save the hand again") from None
-        return cls(nodes, faces, tets, tendons, spacing=float(doc.get("spacing", DEFAULT_SPACING)))
+        model = doc.get("patch_model", "offset")
+        if model not in PATCH_MODELS:
+            raise ValueError(f"the routing's patch_model {model!r} is not one of {PATCH_MODELS}; "
+                             f"save the hand again with this foamlab")
+        return cls(nodes, faces, tets, tendons, spacing=float(doc.get("spacing", DEFAULT_SPACING)),
+                   patch_model=model)
 
     def digest_text(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -680,6 +726,11 @@ class Routing:
             surface_nodes = self._surface_nodes()
             d = np.linalg.norm(self.nodes[surface_nodes] - p, axis=1)
             inside = d < patch_radius
+            if self.patch_model == "affine":
+                key = (v, patch_radius)
+                if key not in self._patch_cache:
+                    self._patch_cache[key] = self._affine_patch(v, p, surface_nodes[inside], patch_radius)
+                return self._patch_cache[key]
             if inside.any():
                 w = (1.0 - (d[inside] / patch_radius) ** 2) ** 2
                 nodes = surface_nodes[inside]
@@ -687,6 +738,29 @@ class Routing:
                 return nodes, w, p - w @ self.nodes[nodes]
         keep = np.asarray(v.bary) > 0
         return self.faces[v.face][keep], np.asarray(v.bary)[keep], np.zeros(3)
+
+    def _affine_patch(self, v: ViaPoint, p, patch_nodes, patch_radius):
+        """Weights over the patch's nodes and the via point's triangle: the smooth bump,
+        changed as little as possible (non-negative least squares) so that they sum to one
+        and reproduce the rest point p (to ~1e-10 m; the last trace goes into c). The
+        triangle's barycentric weights are one such set, so there always is one, and the
+        change is never larger than going over to them. Non-negative: every node of a patch
+        is pulled the way the tendon pulls, as the skin around a stitch is."""
+        from scipy.optimize import nnls
+
+        nodes = np.union1d(patch_nodes, self.faces[v.face])
+        X = self.nodes[nodes]
+        d = np.linalg.norm(X - p, axis=1)
+        bump = (1.0 - np.minimum(d / patch_radius, 1.0) ** 2) ** 2
+        bump = bump / bump.sum() if bump.sum() > 0 else np.full(len(nodes), 1.0 / len(nodes))
+        # rows: closeness to the bump, then (heavily weighted) sum one and reproduction of p
+        reproduce = 1e5 * np.vstack([(X - p).T / patch_radius, np.ones(len(nodes))])
+        A = np.vstack([np.eye(len(nodes)), reproduce])
+        b = np.concatenate([bump, [0.0, 0.0, 0.0, 1e5]])
+        w = nnls(A, b, maxiter=50 * len(nodes))[0]
+        keep = w > 1e-12
+        nodes, w = nodes[keep], w[keep] / w[keep].sum()
+        return nodes, w, p - w @ self.nodes[nodes]
 
     def _embed_in_tet(self, v: ViaPoint):
         p = self._rest_point(v)
@@ -702,7 +776,9 @@ class Routing:
         return self.tets[k], np.clip(bary[k], 0, None) / np.clip(bary[k], 0, None).sum(), np.zeros(3)
 
     def _surface_nodes(self):
-        return np.unique(self.faces)
+        if getattr(self, "_skin_nodes", None) is None:      # once per mesh: every patch asks
+            self._skin_nodes = np.unique(self.faces)
+        return self._skin_nodes
 
     def _trimesh(self):
         if self._surface is None:

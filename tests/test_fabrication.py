@@ -349,14 +349,16 @@ def test_refinement_study_of_a_small_finger_and_bad_levels():
 
 def test_the_patch_refinement_study_carries_one_routing_to_every_mesh():
     recorded = json.loads((REPO / "data" / "four_finger_patch_refinement.json").read_text())
-    assert recorded["patch_radius"] == 0.003 and "3 mm patches" in recorded["what"]
+    assert recorded["patch_radius"] == 0.003 and "3 mm patches (affine)" in recorded["what"]
+    assert recorded["patch_model"] == "affine"
     levels = recorded["levels"]
-    fine, finest = levels["x9 finer"]["displacement_mm"], levels["x27 finer"]["displacement_mm"]
-    # with the same patches on every mesh the fingertips settle: the two finest within 7 %
-    assert all(abs(fine[k] - finest[k]) < 0.07 * finest[k] for k in finest)
+    # not converged at the shipped resolution (README: not even at 28k nodes within 2 mm)
+    assert levels["shipped"]["max_difference_percent"] > 10
     study = refinement_study({"coarser": 6e-7, "shipped": 2e-7}, activation=0.5, patch_radius=0.003)
     for label in ("coarser", "shipped"):
         assert study["levels"][label]["displacement_mm"] == pytest.approx(levels[label]["displacement_mm"],
                                                                           abs=1e-3)
     with pytest.raises(ValueError, match="patch_radius"):
         refinement_study({"shipped": 2e-7}, patch_radius=3.0)
+    with pytest.raises(ValueError, match="patch_model must be one of"):
+        refinement_study({"shipped": 2e-7}, patch_radius=0.003, patch_model="rigid")

@@ -318,3 +318,21 @@ def test_a_routed_hand_goes_to_dask_workers(monkeypatch):
     parallel = datasets.generate(hand, 4, seed=5, high=0.3, chunk_size=2, n_workers=2, progress=False)
     np.testing.assert_allclose(parallel.fingertips, serial.fingertips, atol=1e-7)
     assert parallel.metadata["workers"] == 2 and parallel.n_unconverged == 0
+
+
+def test_the_shipped_patches_are_the_offset_model_and_affine_ones_match_tendons_without_patches(anthro):
+    """foamlab.routing: the offset model's rest offsets do not turn with the fingers; with
+    affine patches the fingertips lie where the same tendons without patches put them."""
+    from foamlab.hands import SHIPPED_PATCH_MODEL
+
+    assert anthro.routing.patch_model == SHIPPED_PATCH_MODEL == "offset"
+    affine = anthro.routing.with_patch_model("affine")
+    bare = affine.copy()
+    for name in bare.names:
+        bare.set_tendon(name, patch_radius=0.0)
+    a = np.full(anthro.n_tendons, 0.3)
+    tips = {label: foamlab.Simulator(anthro.with_routing(r)).solve(a).fingertips
+            for label, r in (("offset", anthro.routing), ("affine", affine), ("bare", bare))}
+    off = np.linalg.norm(tips["offset"] - tips["bare"], axis=1).mean()
+    aff = np.linalg.norm(tips["affine"] - tips["bare"], axis=1).mean()
+    assert aff < 0.5e-3 and off > 5e-3

@@ -7,7 +7,7 @@ import pytest
 import foamlab
 from foamlab import fem
 from foamlab.meshing import box_mesh
-from foamlab.routing import Embedding, Routing, ViaPoint
+from foamlab.routing import PATCH_MODELS, Embedding, Routing, ViaPoint
 
 SIZE = (0.016, 0.016, 0.08)
 
@@ -276,3 +276,41 @@ def test_copy_tendon_rotates_and_refuses_a_reflection(four_finger):
 def test_from_hand_refuses_what_is_no_hand():
     with pytest.raises(ValueError, match="hand must be a foamlab.Hand, got NoneType"):
         Routing.from_hand(None)
+
+
+def _rigidly_moved(nodes, angle=0.9):
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    t = np.array([0.01, -0.02, 0.03])
+    return nodes @ R.T + t, R, t
+
+
+@pytest.mark.parametrize("model", PATCH_MODELS)
+def test_patched_via_points_move_with_the_skin_only_when_affine(model):
+    hand = box_finger((4, 4, 16))
+    e = flexor_routing(hand, patch_radius=0.006).with_patch_model(model).embedding()
+    rest = e.points(hand.nodes)
+    np.testing.assert_allclose(rest, np.array(FLEXOR_POINTS), atol=1e-9)       # both keep the rest points
+    moved, R, t = _rigidly_moved(hand.nodes)
+    drift = np.linalg.norm(e.points(moved) - (rest @ R.T + t), axis=1).max()
+    if model == "affine":
+        assert drift < 1e-9 and np.abs(e.offsets).max() < 1e-9 and e.weights.min() >= 0
+        np.testing.assert_allclose(e.lengths(moved), e.lengths(hand.nodes), atol=1e-12)
+    else:
+        assert drift > 1e-4            # the rest offset stays where it was in space
+
+
+def test_the_patch_model_is_saved_and_files_before_it_keep_the_offset_model(tmp_path):
+    hand = box_finger((3, 3, 12))
+    r = flexor_routing(hand, patch_radius=0.005)
+    assert r.patch_model == "affine" and r.to_dict()["patch_model"] == "affine"
+    legacy = r.with_patch_model("offset").to_dict()
+    assert "patch_model" not in legacy                  # as such files were: the same digests
+    assert Routing.from_dict(legacy, hand.nodes, hand.faces, hand.tets).patch_model == "offset"
+    assert r.transfer(box_finger((4, 4, 16))).patch_model == "affine" and r.copy().patch_model == "affine"
+    saved = hand.with_routing(r).save(tmp_path / "finger.json")
+    assert foamlab.Hand.load(saved).routing.patch_model == "affine"
+    with pytest.raises(ValueError, match="patch_model must be one of"):
+        r.with_patch_model("rigid")
+    with pytest.raises(ValueError, match="patch_model 'rigid' is not one of"):
+        Routing.from_dict({**r.to_dict(), "patch_model": "rigid"}, hand.nodes, hand.faces, hand.tets)

@@ -124,7 +124,7 @@ def _refinement(args):
     levels = EXTENDED_LEVELS if args.extended else REFINEMENT_LEVELS
     study = refinement_study(levels, activation=args.activation,
                              patch_radius=None if args.patch_mm is None else args.patch_mm * 1e-3,
-                             max_tension=args.max_tension)
+                             max_tension=args.max_tension, patch_model=args.patch_model)
     path = write_json(Path(args.out), "foamlab-refinement-study",
                       {**study, "made_by": "python -m foamlab.fabrication " + " ".join(args.argv)})
     print(json.dumps({k: {"n_nodes": v["n_nodes"], "displacement_mm": v["displacement_mm"],
@@ -189,6 +189,8 @@ def main(argv=None):
     p.add_argument("--patch-mm", type=float, default=None,
                    help="carry the shipped routing to every mesh with patches of this radius (mm)")
     p.add_argument("--max-tension", type=float, default=None, help="tendon force limit (N)")
+    p.add_argument("--patch-model", default="affine", choices=["affine", "offset"],
+                   help="how patches bind their via points (offset: studies recorded before 2026-12-22)")
     p.set_defaults(run=_refinement)
 
     args = parser.parse_args(argv)

@@ -77,7 +77,7 @@ def _flexor_displacements(hand: Hand, activation: float, **simulator_options):
 
 
 def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_radius=None,
-                     max_tension=None) -> dict:
+                     max_tension=None, patch_model: str = "affine") -> dict:
     """Fingertip displacement of each finger, its flexor at ``activation`` (1: the
     hand's maximum contraction, 50 %), on meshes of one surface at several TetGen
     ``max_volume`` levels.
@@ -96,6 +96,8 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
         each via point pulling on a patch of that radius, so the tendons are the same on
         every mesh and only the foam's resolution changes.
     max_tension : a tendon force limit (N) for every level, or None.
+    patch_model : how the patches bind their via points (:data:`foamlab.routing.PATCH_MODELS`;
+        "offset" repeats studies recorded before 2026-12-22).
 
     Returns
     -------
@@ -134,16 +136,18 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
         if not (np.isfinite(patch_radius) and 0 < patch_radius <= 0.05):
             raise ValueError(f"patch_radius must be 0..0.05 m (3 mm is 0.003), got {patch_radius!r}")
         design = Routing.from_hand(four_finger() if build is None else build(SHIPPED_MAX_VOLUME))
+        design = design.with_patch_model(patch_model)
         for name in design.names:
             design.set_tendon(name, patch_radius=float(patch_radius))
     options = {} if max_tension is None else {"max_tension": max_tension}
     tendons = ("each mesh's node-bound tendons" if design is None else
-               f"the shipped routing on every mesh with {patch_radius * 1e3:g} mm patches")
+               f"the shipped routing on every mesh with {patch_radius * 1e3:g} mm patches ({patch_model})")
     limit = "" if max_tension is None else f", tendon force limit {max_tension:g} N"
     out = {"what": "SIMULATED fingertip displacement (mm) with each finger's flexor at activation "
                    f"{activation:g}, alone, on meshes of one surface (TetGen max_volume per level), "
                    f"{tendons}{limit}",
            "activation": activation, "patch_radius": patch_radius, "max_tension": max_tension,
+           **({} if design is None else {"patch_model": patch_model}),
            "levels": {}, "converged": True}
     for label, v in levels.items():
         t0 = time.perf_counter()
