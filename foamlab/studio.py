@@ -106,11 +106,17 @@ class RoutingStudio:
         if not isinstance(hand, Hand):
             raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.routing = Routing.from_hand(hand)
+        # a design binds its patches affinely; a hand file of the offset model (the shipped
+        # patched hands) is converted, and the status line says so (foamlab.routing)
+        converted = self.routing.patch_model == "offset" and any(
+            self.routing.route(n).patch_radius > 0 for n in self.routing.names)
+        if converted:
+            self.routing = self.routing.with_patch_model("affine")
         self._base = hand
         self.patch_radius = float(patch_radius)
         self.max_contraction = float(max_contraction)
         self.simulator_options = dict(simulator_options or {})
-        self.hand = hand.with_routing(self.routing) if hand.routing is None else hand
+        self.hand = hand.with_routing(self.routing) if hand.routing is None or converted else hand
         self.scene = HandScene(self.hand, height=height)
         self.selected = self.hand.tendon_names[0] if self.hand.n_tendons else None
         self.pending: dict = {}                 # new tendons with fewer than two via points
@@ -177,6 +183,9 @@ class RoutingStudio:
         self.scene.on_drag(self._on_drag)
         self.live = None
         self._rebuild()
+        if converted:                           # on the edit line, which the solves leave alone
+            self._edited("this hand's patches used the offset model, whose rest offsets do not turn with "
+                         "the fingers; the studio binds them affinely (foamlab.routing, README)")
         # the view on top at full width (in an HBox a width:100% canvas gets no width)
         self.widget = w.VBox([self.scene.view, self.status, w.HBox([
             w.VBox([self.tendon_list, w.HBox([self.name_box, *self.buttons.values()]), self.mode_buttons,
