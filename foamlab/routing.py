@@ -15,7 +15,7 @@ surface uses its triangle's barycentric weights (c = 0), one under the skin the 
 tetrahedron that holds it. With a ``patch_radius`` a via point spreads its load over the
 surface nodes within that radius: smooth weights w_j ~ (1 - (d_j / r)^2)^2, corrected by
 the least change that keeps them non-negative and makes them reproduce the via point's rest
-position (the *affine* patch model: weights summing to one, c ~ 1e-10 m, so the point moves
+position (the *affine* patch model: weights summing to one, c below 0.1 um, so the point moves
 with the skin under any rigid motion). A tendon that pulls on single nodes is a point load on a continuum and its
 effect does not converge as the mesh is refined; a patch of a fixed physical size does.
 
@@ -742,7 +742,7 @@ class Routing:
     def _affine_patch(self, v: ViaPoint, p, patch_nodes, patch_radius):
         """Weights over the patch's nodes and the via point's triangle: the smooth bump,
         changed as little as possible (non-negative least squares) so that they sum to one
-        and reproduce the rest point p (to ~1e-10 m; the last trace goes into c). The
+        and reproduce the rest point p (to 0.1 um or better; the last trace goes into c). The
         triangle's barycentric weights are one such set, so there always is one, and the
         change is never larger than going over to them. Non-negative: every node of a patch
         is pulled the way the tendon pulls, as the skin around a stitch is."""
