@@ -79,7 +79,8 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None
 
     if shape is None:
         shape = reproducible_surface("gripper", surface(edge_length))   # the shipped bits, if the same
-    return assemble("gripper", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL, max_volume=max_volume,
+    return assemble("gripper", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
+                    max_volume=max_volume,
                     built_by="foamlab.gripper.build", edge_length=edge_length,
                     description="Two-finger soft foam gripper (procedural; Schlagenhauf et al. 2018, "
                                 "Sec. II: planar grippers)")

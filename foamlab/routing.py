@@ -16,8 +16,10 @@ tetrahedron that holds it. With a ``patch_radius`` a via point spreads its load 
 surface nodes within that radius: smooth weights w_j ~ (1 - (d_j / r)^2)^2, corrected by
 the least change that keeps them non-negative and makes them reproduce the via point's rest
 position (the *affine* patch model: weights summing to one, c below 0.1 um, so the point moves
-with the skin under any rigid motion). A tendon that pulls on single nodes is a point load on a continuum and its
-effect does not converge as the mesh is refined; a patch of a fixed physical size does.
+with the skin under any rigid motion). A tendon that pulls on single nodes is a point load on
+a continuum and its effect does not converge as the mesh is refined; a patch of a fixed
+physical size does. The paper's node-bound tendon is the special case of a via point on a
+node (:meth:`Routing.from_hand`).
 
 Routings saved before 2026-12-22 use the *offset* patch model: the normalised smooth weights
 and a constant c that puts the point back on the skin at rest. That c is fixed in space, so it
@@ -26,8 +28,7 @@ point by about as much against the skin, as much as a 5 % contraction shortens a
 the shipped anthropomorphic hand at full activation its fingertips then lie 32 mm (mean) from
 those of the same tendons without patches; with affine patches 0.12 mm. Such files load with
 the model they were made with (their recorded results stay reproducible);
-:meth:`Routing.with_patch_model` converts. The paper's node-bound tendon is the special case of a via point on a
-node (:meth:`Routing.from_hand`).
+:meth:`Routing.with_patch_model` converts.
 """
 from __future__ import annotations
 

@@ -91,6 +91,7 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None
 
     if shape is None:
         shape = reproducible_surface("three_finger", surface(edge_length))   # the shipped bits, if the same
-    return assemble("three_finger", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL, max_volume=max_volume,
+    return assemble("three_finger", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
+                    max_volume=max_volume,
                     built_by="foamlab.three_finger.build", edge_length=edge_length,
                     description="Three-finger foam hand (procedural; Schlagenhauf et al. 2018, Sec. II)")

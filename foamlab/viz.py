@@ -116,8 +116,9 @@ class HandScene:
         except (TypeError, ValueError):
             x = np.empty(0)
         if x.shape != (self.hand.n_nodes, 3):
+            shape = f" of shape {x.shape}" if isinstance(state, (np.ndarray, list, tuple)) else ""
             raise ValueError(f"a pose is a SolveResult or node positions ({self.hand.n_nodes}, 3) in m, "
-                             f"got {type(state).__name__}" + (f" of shape {x.shape}" if isinstance(state, (np.ndarray, list, tuple)) else ""))
+                             f"got {type(state).__name__}{shape}")
         if not np.all(np.isfinite(x)):
             raise ValueError("positions contain NaN or infinity")
         tensions = np.zeros(self.hand.n_tendons) if tensions is None else np.asarray(tensions, float)
