@@ -71,6 +71,12 @@ RADIAL_EXIT = {"ring": 0.005, "little": 0.009}
 FLEXOR_TILT = {"ring": 0.8, "little": 0.8}
 #: the surface's edge length (m) of the shipped hand
 EDGE_LENGTH = 0.0065
+#: how its patches bind their via points (foamlab.routing): "offset", the model it was built
+#: with in 2026-12 and every result recorded from it was made with (the 100k and 1k datasets,
+#: its Fig. 9, IK tables, latency table, policies, the ordering experiment). The offset model is
+#: wrong (its rest offsets do not turn with the fingers: fingertips 10-32 mm off); it stays until
+#: those results are re-recorded with "affine". ``hand.routing.with_patch_model("affine")`` now.
+PATCH_MODEL = "offset"
 BOUNDS = ((-0.060, -0.030, -0.001), (0.085, 0.045, 0.175))
 
 #: maximum contraction (activation 1) of each kind of tendon: a flexor at 1 curls its
@@ -178,11 +184,11 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 4e-7, min_ratio:
     the set of surface nodes within 4 mm of its finger's distal end
     (:func:`foamlab.hands.assemble`). ``shape``: the surface to mesh, if already made (by
     ``surface(edge_length)``, through :func:`foamlab.hands.reproducible_surface`)."""
-    from .hands import SHIPPED_PATCH_MODEL, assemble, reproducible_surface
+    from .hands import assemble, reproducible_surface
 
     if shape is None:
         shape = reproducible_surface("anthropomorphic", surface(edge_length))   # the shipped bits, if the same
-    return assemble("anthropomorphic", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
+    return assemble("anthropomorphic", shape, _frames(), _route, patch_model=PATCH_MODEL,
                     max_volume=max_volume, min_ratio=min_ratio, built_by="foamlab.anthropomorphic.build",
                     description="Five-finger anthropomorphic foam hand with an opposable thumb "
                                 "(procedural stand-in for the scanned hand of Schlagenhauf et al. "

@@ -75,12 +75,11 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None
     """Mesh and route the gripper (see the module's text); with the defaults this
     rebuilds the shipped ``data/gripper.json``. ``shape``: the surface to mesh, if already
     made (by ``surface(edge_length)``, through :func:`foamlab.hands.reproducible_surface`)."""
-    from .hands import SHIPPED_PATCH_MODEL, assemble, reproducible_surface
+    from .hands import assemble, reproducible_surface
 
     if shape is None:
         shape = reproducible_surface("gripper", surface(edge_length))   # the shipped bits, if the same
-    return assemble("gripper", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
-                    max_volume=max_volume,
+    return assemble("gripper", shape, _frames(), _route, max_volume=max_volume,
                     built_by="foamlab.gripper.build", edge_length=edge_length,
                     description="Two-finger soft foam gripper (procedural; Schlagenhauf et al. 2018, "
                                 "Sec. II: planar grippers)")

@@ -164,14 +164,6 @@ def build_four_finger(max_volume: float = 2e-7, edge_length: float = 0.03, open_
                                                         for n, (dx, dy) in FINGER_DIRECTIONS.items()}})
 
 
-#: the patch model the shipped anthropomorphic hand, gripper and three-finger hand were
-#: built with, and their recorded results made with: "offset" (foamlab.routing says why it
-#: is wrong). Their builders keep it so that the hand files and the results recorded from them
-#: (datasets, the anthropomorphic Fig. 9, policies) stay reproducible until they are re-recorded
-#: with "affine"; Routing.with_patch_model("affine") gives the corrected hand now.
-SHIPPED_PATCH_MODEL = "offset"
-
-
 def assemble(name, surface, fingers, route, *, max_volume, min_ratio=1.5, min_dihedral=12.0,
              tip_radius=None, tip_points=None, description="", built_by="", patch_model="affine",
              **metadata) -> Hand:

@@ -87,11 +87,10 @@ def build(edge_length: float = EDGE_LENGTH, max_volume: float = 3e-7, shape=None
     this rebuilds the shipped ``data/three_finger.json``. ``shape``: the surface to mesh,
     if already made (by ``surface(edge_length)``, through
     :func:`foamlab.hands.reproducible_surface`)."""
-    from .hands import SHIPPED_PATCH_MODEL, assemble, reproducible_surface
+    from .hands import assemble, reproducible_surface
 
     if shape is None:
         shape = reproducible_surface("three_finger", surface(edge_length))   # the shipped bits, if the same
-    return assemble("three_finger", shape, _frames(), _route, patch_model=SHIPPED_PATCH_MODEL,
-                    max_volume=max_volume,
+    return assemble("three_finger", shape, _frames(), _route, max_volume=max_volume,
                     built_by="foamlab.three_finger.build", edge_length=edge_length,
                     description="Three-finger foam hand (procedural; Schlagenhauf et al. 2018, Sec. II)")

@@ -183,7 +183,8 @@ def test_gripper_closes_on_a_grasp():
     sim = foamlab.Simulator(hands.gripper())
     names = sim.hand.tendon_names
     rest = sim.solve(np.zeros(4)).fingertips
-    grasp = sim.solve({"left_flexor": 0.6, "right_flexor": 0.6}).fingertips
+    # the tips meet at 0.5 (affine patches; beyond, with no contact model, they pass each other)
+    grasp = sim.solve({"left_flexor": 0.5, "right_flexor": 0.5}).fingertips
     assert np.linalg.norm(rest[0] - rest[1]) > 0.03 and np.linalg.norm(grasp[0] - grasp[1]) < 0.005
     assert names == ["left_flexor", "left_extensor", "right_flexor", "right_extensor"]
 
@@ -323,9 +324,8 @@ def test_a_routed_hand_goes_to_dask_workers(monkeypatch):
 def test_the_shipped_patches_are_the_offset_model_and_affine_ones_match_tendons_without_patches(anthro):
     """foamlab.routing: the offset model's rest offsets do not turn with the fingers; with
     affine patches the fingertips lie where the same tendons without patches put them."""
-    from foamlab.hands import SHIPPED_PATCH_MODEL
-
-    assert anthro.routing.patch_model == SHIPPED_PATCH_MODEL == "offset"
+    assert anthro.routing.patch_model == anthropomorphic.PATCH_MODEL == "offset"
+    assert hands.gripper().routing.patch_model == hands.three_finger().routing.patch_model == "affine"
     affine = anthro.routing.with_patch_model("affine")
     bare = affine.copy()
     for name in bare.names:

@@ -122,12 +122,12 @@ def test_motions_record_play_save_and_survive_a_change_of_tendons(studio, tmp_pa
 
 
 def test_the_studio_designs_with_affine_patches_and_says_when_it_converted_a_hand():
-    gripper = foamlab.hands.gripper()
-    assert gripper.routing.patch_model == "offset"
-    studio = RoutingStudio(gripper)
+    shipped = foamlab.hands.anthropomorphic()
+    assert shipped.routing.patch_model == "offset"
+    studio = RoutingStudio(shipped)
     try:
         assert studio.routing.patch_model == "affine" and studio.hand.routing.patch_model == "affine"
-        assert "offset model" in studio.edit_line.value and gripper.routing.patch_model == "offset"
+        assert "offset model" in studio.edit_line.value and shipped.routing.patch_model == "offset"
     finally:
         studio.close()
     plain = RoutingStudio(foamlab.hands.four_finger())
