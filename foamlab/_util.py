@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "widget_action"]
+__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "widget_action",
+           "status_html"]
 
 
 def positive(value, name: str, unit: str) -> float:
@@ -46,6 +47,13 @@ def widget_action(action, report):
         except Exception as err:
             report(f"could not do that: {type(err).__name__}: {err}")
     return run
+
+
+def status_html(text: str, error: bool = False) -> str:
+    """``text`` for a widget's status line: escaped, red if it is an error."""
+    import html
+
+    return f'<span style="color:{"#a00" if error else "#333"}">{html.escape(text)}</span>'
 
 
 @contextmanager

@@ -3,11 +3,9 @@ keyframe editor and a loop-rate display. Each works with or without hardware and
 be driven from code (set ``.value``, call ``.click()``), which the tests do."""
 from __future__ import annotations
 
-import html
-
 import numpy as np
 
-from ._util import widget_action
+from ._util import status_html, widget_action
 
 __all__ = ["TendonCalibrationPanel", "KeyframeEditor", "LoopMonitor"]
 
@@ -52,9 +50,8 @@ class TendonCalibrationPanel:
         rows = "".join(f"<tr><td>{n}</td><td>{s if s is not None else '-'}</td><td>{f if f is not None else '-'}"
                        f"</td></tr>" for n, s, f in zip(self.names, self.slack, self.full))
         self.message = note
-        colour = "#a00" if error else "#333"
         self.status.value = (f"<table><tr><th>tendon</th><th>slack</th><th>full</th></tr>{rows}</table>"
-                             + (f'<p style="color:{colour}">{html.escape(note)}</p>' if note else ""))
+                             + (f"<p>{status_html(note, error)}</p>" if note else ""))
 
     def _error(self, text):
         self._show(text, error=True)
@@ -129,7 +126,7 @@ class KeyframeEditor:
 
     def _error(self, text):
         # the keyframes so far stay listed: an error never hides what was added
-        self._list(f'<p style="color:#a00">{html.escape(text)}</p>')
+        self._list(f"<p>{status_html(text, error=True)}</p>")
 
 
 class LoopMonitor:

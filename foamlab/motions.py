@@ -26,14 +26,13 @@ Example
 """
 from __future__ import annotations
 
-import html
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ._util import positive, replacing, widget_action
+from ._util import positive, replacing, status_html, widget_action
 from .keyframes import Keyframes
 
 __all__ = ["Recorder", "thin", "frames", "play", "save_html"]
@@ -213,7 +212,7 @@ class Recorder:
             count.value = f"{len(self)} poses, {self.times[-1] if self.times else 0:.1f} s"
 
         def failed(text):
-            count.value = f'<span style="color:#a00">{html.escape(text)}</span>'
+            count.value = status_html(text, error=True)
 
         def doing(action):
             return widget_action(lambda *args: (action(*args), show()), failed)

@@ -211,6 +211,7 @@ class Routing:
         self._geodesic = None
         self._gap_cache: dict = {}          # straight segment (a pair of ViaPoints) -> gap (m)
         self._patch_cache: dict = {}        # (ViaPoint, radius) -> affine patch (an edit re-embeds all)
+        self._skin_nodes = None
         for name, route in (tendons or {}).items():
             self._check_route(name, route)
             self._tendons[name] = route
@@ -294,9 +295,9 @@ class Routing:
         >>> legacy.patch_model, legacy.with_patch_model("affine").patch_model
         ('offset', 'affine')
         """
-        twin = self.copy()
         if patch_model not in PATCH_MODELS:
             raise ValueError(f"patch_model must be one of {PATCH_MODELS}, got {patch_model!r}")
+        twin = self.copy()
         twin.patch_model = patch_model
         return twin
 
@@ -722,16 +723,16 @@ class Routing:
     def _embed(self, v: ViaPoint, patch_radius: float):
         if v.depth > 0:
             return self._embed_in_tet(v)
+        if patch_radius > 0 and self.patch_model == "affine":
+            key = (v, patch_radius)
+            if key not in self._patch_cache:
+                self._patch_cache[key] = self._affine_patch(v, patch_radius)
+            return self._patch_cache[key]
         p = self._rest_point(v)
         if patch_radius > 0:
             surface_nodes = self._surface_nodes()
             d = np.linalg.norm(self.nodes[surface_nodes] - p, axis=1)
             inside = d < patch_radius
-            if self.patch_model == "affine":
-                key = (v, patch_radius)
-                if key not in self._patch_cache:
-                    self._patch_cache[key] = self._affine_patch(v, p, surface_nodes[inside], patch_radius)
-                return self._patch_cache[key]
             if inside.any():
                 w = (1.0 - (d[inside] / patch_radius) ** 2) ** 2
                 nodes = surface_nodes[inside]
@@ -740,7 +741,7 @@ class Routing:
         keep = np.asarray(v.bary) > 0
         return self.faces[v.face][keep], np.asarray(v.bary)[keep], np.zeros(3)
 
-    def _affine_patch(self, v: ViaPoint, p, patch_nodes, patch_radius):
+    def _affine_patch(self, v: ViaPoint, patch_radius):
         """Weights over the patch's nodes and the via point's triangle: the smooth bump,
         changed as little as possible (non-negative least squares) so that they sum to one
         and reproduce the rest point p (to 0.1 um or better; the last trace goes into c). The
@@ -749,7 +750,10 @@ class Routing:
         is pulled the way the tendon pulls, as the skin around a stitch is."""
         from scipy.optimize import nnls
 
-        nodes = np.union1d(patch_nodes, self.faces[v.face])
+        p = self._rest_point(v)
+        skin = self._surface_nodes()
+        near = skin[np.linalg.norm(self.nodes[skin] - p, axis=1) < patch_radius]
+        nodes = np.union1d(near, self.faces[v.face])
         X = self.nodes[nodes]
         d = np.linalg.norm(X - p, axis=1)
         bump = (1.0 - np.minimum(d / patch_radius, 1.0) ** 2) ** 2
@@ -777,7 +781,7 @@ class Routing:
         return self.tets[k], np.clip(bary[k], 0, None) / np.clip(bary[k], 0, None).sum(), np.zeros(3)
 
     def _surface_nodes(self):
-        if getattr(self, "_skin_nodes", None) is None:      # once per mesh: every patch asks
+        if self._skin_nodes is None:                        # once per mesh: every patch asks
             self._skin_nodes = np.unique(self.faces)
         return self._skin_nodes
 
