@@ -607,6 +607,8 @@ class Simulator:
             if stats["converged"] and soft["stages"]:
                 stats["message"] = (f"converged after a soft start ({soft['stages']} stage"
                                     f"{'s' if soft['stages'] > 1 else ''} with softer tendons)")
+            elif stats["converged"] and soft.get("stopped_short"):
+                stats["message"] = "converged after a soft start (from where its stage with softer tendons stopped)"
         stages = 1
         if continuation and not stats["converged"]:
             x, stats, stages = self._continue(x_start, start_a, self._loads(start_f), a, loads, max_iter, stats)
@@ -630,7 +632,10 @@ class Simulator:
         (contractions of up to 50 %) starts with tendons that would pull with up to
         3,500 N, and Newton then takes many short steps: softened, 12 such solves took
         15 factorisations each instead of 49 (0.55 s instead of 1.9 s). A stage that
-        fails ends the softening where it got to. Returns (x, work done: iterations,
+        fails ends the softening where it got to: its last iterate, where that has a lower
+        energy than the stage's start (1 of 120 cold anthropomorphic poses measured: 1.5 s
+        instead of 3.0 s, where dropping it made Newton start again from rest and fail,
+        and load continuation finish). Returns (x, work done: iterations,
         factorizations, stages that converged), or (x, None) where no stage is needed."""
         if threshold is None or not self.hand.n_tendons:
             return x, None
@@ -652,6 +657,10 @@ class Simulator:
                 work["iterations"] += st["iterations"]
                 work["factorizations"] += st["factorizations"]
                 if not st["converged"]:
+                    # its last iterate, if better in the full problem, still saves work
+                    self.tendon_stiffness = k_full
+                    if self._energy(x_stage, a, loads) < self._energy(x, a, loads):
+                        x, work["stopped_short"] = x_stage, True
                     break
                 x = x_stage
                 work["stages"] += 1

@@ -286,6 +286,27 @@ def test_the_soft_start_saves_most_factorisations_of_a_cold_anthropomorphic_solv
     assert soft < 0.6 * plain, (soft, plain)
 
 
+def test_a_soft_stage_that_stops_short_hands_its_iterate_on(four_finger_sim):
+    sim = four_finger_sim.copy()
+    a = np.full(10, 0.8)
+    loads = sim._loads(None)
+    x, work = sim._soft_start(sim.rest, a, loads, 3, 1000.0)      # 3 iterations: the stage fails
+    assert work["stages"] == 0 and work["stopped_short"]
+    assert sim._energy(x, a, loads) < sim._energy(sim.rest, a, loads)
+    assert sim.tendon_stiffness == four_finger_sim.tendon_stiffness
+
+
+def test_a_cold_anthropomorphic_pose_whose_soft_stage_stalls_needs_no_load_continuation():
+    # the 6th of seed 0's poses: its softened stage stalls near two tendons' kink and
+    # stops at max_iter; starting again from rest then failed too, and load
+    # continuation took 94 factorisations (3.0 s); from the stage's iterate, 43
+    sim = foamlab.Simulator(foamlab.hands.anthropomorphic())
+    a = np.random.default_rng(0).uniform(0, 1, (6, sim.hand.n_tendons))[5]
+    res = sim.solve(a)
+    assert res.converged and "continuation" not in res.message, res.message
+    assert res.factorizations < 60
+
+
 def test_node_jacobian_holds_the_fingertip_rows(four_finger_sim):
     sim = four_finger_sim
     res = sim.solve(np.full(10, 0.2))
