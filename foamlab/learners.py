@@ -102,6 +102,10 @@ class Ridge(_Learner):
         from sklearn.pipeline import make_pipeline
         from sklearn.preprocessing import StandardScaler
 
+        alphas = np.atleast_1d(np.asarray(self.alphas, dtype=float))
+        if not (alphas.size and np.all(np.isfinite(alphas)) and np.all(alphas > 0)):
+            raise ValueError(f"alphas must be regularisation strengths > 0 (one or several to choose from "
+                             f"by cross-validation), got {self.alphas!r}")
         X, Y = _check_xy(fingertips, activations)
         self.model_ = make_pipeline(StandardScaler(), RidgeCV(alphas=self.alphas)).fit(X, Y)
         self.alpha_ = float(self.model_[-1].alpha_)
@@ -253,6 +257,10 @@ class LocalLinear(_Learner):
     def fit(self, fingertips, activations):
         from scipy.spatial import cKDTree
 
+        if isinstance(self.k, bool) or not isinstance(self.k, (int, np.integer)) or self.k < 1:
+            raise ValueError(f"k must be a whole number >= 1 (training poses per local fit), got {self.k!r}")
+        if not (np.isfinite(self.ridge) and self.ridge >= 0):
+            raise ValueError(f"ridge must be a number >= 0, got {self.ridge!r}")
         X, Y = _check_xy(fingertips, activations)
         if len(X) < 2:
             raise ValueError("LocalLinear needs at least two training poses")
@@ -379,6 +387,11 @@ class SimulationRefined(_Learner):
     def fit(self, fingertips, activations):
         from .warmstart import Reservoir, tendon_groups
 
+        from .simulator import Simulator
+
+        if not isinstance(self.simulator, Simulator):
+            raise ValueError(f"SimulationRefined refines by simulation: its simulator must be a "
+                             f"foamlab.Simulator, got {type(self.simulator).__name__}")
         X, Y = _check_xy(fingertips, activations)
         if not isinstance(self.seed_poses, (int, np.integer)) or self.seed_poses < 0:
             raise ValueError(f"seed_poses must be a whole number >= 0, got {self.seed_poses!r}")

@@ -678,7 +678,7 @@ class Routing:
             b = np.asarray(v.bary, float)
             if b.shape != (3,) or b.min() < -1e-9 or abs(b.sum() - 1) > 1e-6:
                 raise ValueError(f"via point {i} of tendon {name!r} is off its triangle (barycentric "
-                                 f"{tuple(np.round(b, 4))}: three numbers >= 0 summing to 1)")
+                                 f"{tuple(np.round(b, 4).tolist())}: three numbers >= 0 summing to 1)")
             if not (np.isfinite(v.depth) and v.depth >= 0):
                 raise ValueError(f"via point {i} of tendon {name!r}: depth must be >= 0 m, got {v.depth}")
         rest = np.array([self._rest_point(v) for v in route.via])

@@ -574,6 +574,8 @@ class Simulator:
         a = self._check_activations(activations)
         f = self._check_forces(forces)
         strict = self.strict if strict is None else bool(strict)
+        if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
+            raise ValueError(f"max_iter must be a whole number >= 1 (Newton iterations per stage), got {max_iter!r}")
         max_iter = self.max_iter if max_iter is None else int(max_iter)
         if soft_start_force is None:
             soft_start_force = self.soft_start_force

@@ -92,6 +92,8 @@ class PoseSet:
 
     @classmethod
     def random(cls, tendon_names, n, high=1.0, seed=0):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"n must be a whole number >= 1 (poses to draw), got {n!r}")
         rng = np.random.default_rng(seed)
         A = high * rng.random((int(n), len(tendon_names)))
         return cls(A, [f"random {i}" for i in range(int(n))], ["random"] * int(n), tendon_names)
@@ -155,7 +157,10 @@ class PoseSet:
     def paper_default(cls, tendon_names, n=120, high=0.6, seed=0):
         """As in the paper: oppositions and grasps, filled up with random poses to ``n``."""
         fixed = cls.oppositions(tendon_names) + cls.grasps(tendon_names)
-        return fixed + cls.random(tendon_names, max(n - len(fixed), 0), high=high, seed=seed)
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < len(fixed):
+            raise ValueError(f"n must be a whole number >= {len(fixed)} (this hand's {len(fixed)} oppositions "
+                             f"and grasps, filled up with random poses), got {n!r}")
+        return fixed if n == len(fixed) else fixed + cls.random(tendon_names, n - len(fixed), high=high, seed=seed)
 
     def coverage(self, n_probe=4000, high=1.0, seed=0) -> float:
         """Mean distance from random activation vectors (uniform in [0, high]) to the
@@ -864,9 +869,14 @@ def main(argv=None):
         names = getattr(hands, args.hand)().tendon_names
     except AttributeError:
         parser.error(f"unknown hand {args.hand!r}")
+    try:
+        poses = PoseSet.paper_default(names, n=args.poses, seed=args.seed)
+    except ValueError as err:
+        parser.error(f"--poses: {err}")
+    if args.repetitions < 1:
+        parser.error(f"--repetitions must be a whole number >= 1, got {args.repetitions}")
     work = out.with_name(out.stem + ".work.sqlite")
-    session = synthetic_session(work, names, PoseSet.paper_default(names, n=args.poses, seed=args.seed),
-                                repetitions=args.repetitions, seed=args.seed)
+    session = synthetic_session(work, names, poses, repetitions=args.repetitions, seed=args.seed)
     session.archive(out)
     session.close()
     for suffix in ("", "-wal", "-shm"):

@@ -45,6 +45,15 @@ def test_unfitted_and_bad_input_errors():
         learners.Ridge().fit(np.zeros((4, 3)), np.zeros((5, 2)))
     with pytest.raises(ValueError, match="NaN"):
         learners.LocalLinear().fit(np.full((4, 3), np.nan), np.zeros((4, 2)))
+    X, Y = np.random.default_rng(0).random((8, 3)), np.random.default_rng(1).random((8, 2))
+    with pytest.raises(ValueError, match="k must be a whole number >= 1"):
+        learners.LocalLinear(k=0).fit(X, Y)
+    with pytest.raises(ValueError, match="ridge must be a number >= 0"):
+        learners.LocalLinear(ridge=-1.0).fit(X, Y)
+    with pytest.raises(ValueError, match="alphas must be regularisation strengths > 0"):
+        learners.Ridge(alphas=-1.0).fit(X, Y)
+    with pytest.raises(ValueError, match="must be a foamlab.Simulator, got NoneType"):
+        learners.SimulationRefined(None).fit(X, Y)
 
 
 def test_nearest_neighbour_returns_training_activations(finger_data):

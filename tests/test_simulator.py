@@ -417,6 +417,9 @@ def test_bad_forces_and_starts(four_finger_sim):
         sim.solve(a, x0=np.zeros((5, 3)))
     with pytest.raises(ValueError, match="inverts"):
         sim.solve(a, x0=sim.rest * [1, 1, -1])
+    for bad in (0, -1, 2.5):
+        with pytest.raises(ValueError, match="max_iter must be a whole number >= 1"):
+            sim.solve(a, max_iter=bad)
 
 
 @pytest.mark.parametrize("kwargs, word", [

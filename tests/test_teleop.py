@@ -30,6 +30,14 @@ def test_pose_sets_have_the_papers_kinds_and_a_coverage_measure():
         ps.add(np.full(10, 2.0), "bad")
     with pytest.raises(ValueError, match="activations"):
         ps.add(np.zeros(3), "short")
+    with pytest.raises(ValueError, match="n must be a whole number >= 1"):
+        teleop.PoseSet.random(NAMES, 0)
+    with pytest.raises(ValueError, match="n must be a whole number >= 7"):   # its 7 fixed poses
+        teleop.PoseSet.paper_default(NAMES, n=3)
+    assert len(teleop.PoseSet.paper_default(NAMES, n=7)) == 7
+    cli = subprocess.run([sys.executable, "-m", "foamlab.teleop", "synthetic", "--out", "x.sqlite", "--poses", "3"],
+                         capture_output=True, text=True)
+    assert cli.returncode == 2 and "--poses: n must be a whole number >= 7" in cli.stderr
 
 
 def test_session_commits_each_recording_and_resumes(tmp_path):
