@@ -169,7 +169,7 @@ def query_latency(train: Dataset, targets, simulator, size=None, progress=None, 
     """
     X = np.atleast_2d(np.asarray(targets, dtype=float))
     train.check_hand(simulator.hand)
-    rows = _training_rows(train, size or int(train.converged.sum()))
+    rows = _training_rows(train, int(train.converged.sum()) if size is None else size)
     model = L.SimulationRefined(simulator, base=L.LocalLinear(), **params)
     model.fit(train.fingertips[rows], train.activations[rows])
     _check_same_hand(model, simulator, X)
@@ -212,6 +212,8 @@ def _row_key(row):
 
 def _training_rows(train: Dataset, size: int) -> np.ndarray:
     ok = np.nonzero(train.converged)[0]
+    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
+        raise ValueError(f"a training size is a whole number of poses >= 1, got {size!r}")
     if size > len(ok):
         raise ValueError(f"training size {size} exceeds the {len(ok)} converged poses of the training "
                          f"set; choose sizes up to {len(ok)} (--sizes, e.g. --sizes "

@@ -41,6 +41,13 @@ def measured(finger, session):
 
 
 # ---------------------------------------------------------------------- protocol
+def test_the_virtual_lab_refuses_a_session_of_no_trials(session, tmp_path):
+    lab = session[0]
+    with pytest.raises(ValueError, match="n_trials must be a whole number >= 1"):
+        lab.write_session(tmp_path / "none", 0)
+    assert not (tmp_path / "none").exists()
+
+
 def test_the_papers_protocol():
     hand = foamlab.hands.four_finger()
     p = Protocol.paper(hand)
