@@ -66,6 +66,9 @@ def thin(keyframes: Keyframes, tolerance: float) -> Keyframes:
     >>> thin(kf, 0.01).times.tolist()
     [0.0, 2.0, 3.0]
     """
+    if not isinstance(keyframes, Keyframes):
+        raise ValueError(f"thin needs a foamlab.keyframes.Keyframes (e.g. a Recorder's keyframes()), "
+                         f"got {type(keyframes).__name__}")
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be a number >= 0 (activation units), got {tolerance!r}")
     t, a = keyframes.times, keyframes.activations

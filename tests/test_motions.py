@@ -101,6 +101,8 @@ def test_thinning_keeps_the_motion_within_the_tolerance():
     assert 2 < len(few.times) < len(t)
     assert np.abs(few.at(t, "linear") - a).max() <= 0.02 + 1e-12
     assert thin(kf, 0.0).times.size == t.size
+    with pytest.raises(ValueError, match="thin needs a foamlab.keyframes.Keyframes"):
+        thin(list(a), 0.02)
 
 
 def test_playback_in_the_scene_and_an_animated_page(four_finger, four_finger_sim, tmp_path):
