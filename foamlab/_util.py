@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 import stat
 import time
@@ -13,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "widget_action",
-           "status_html"]
+__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "whole",
+           "widget_action", "status_html"]
 
 
 def positive(value, name: str, unit: str) -> float:
@@ -26,6 +27,26 @@ def positive(value, name: str, unit: str) -> float:
     if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{name} must be a positive number ({unit}), got {value!r}")
     return x
+
+
+def whole(value, name: str, least: int = 1, what: str = "") -> int:
+    """``value`` as an int if it is a whole number >= ``least`` (2 or 2.0, not True or
+    "2"), else a ValueError that says so, ``what`` appended to the name.
+
+    Example
+    -------
+    >>> whole(3.0, "n")
+    3
+    >>> whole(0, "n", what=" (poses)")
+    Traceback (most recent call last):
+    ...
+    ValueError: n must be a whole number >= 1 (poses), got 0
+    """
+    ok = (isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+          and float(value).is_integer() and value >= least)
+    if not ok:
+        raise ValueError(f"{name} must be a whole number >= {least}{what}, got {value!r}")
+    return int(value)
 
 
 def widget_action(action, report):

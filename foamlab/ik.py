@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from . import learners as L
+from ._util import whole
 from .datasets import Dataset
 from .processes import spawned_map, worker_count
 from .warmstart import chain_order as _chain_order
@@ -212,8 +213,7 @@ def _row_key(row):
 
 def _training_rows(train: Dataset, size: int) -> np.ndarray:
     ok = np.nonzero(train.converged)[0]
-    if isinstance(size, bool) or not isinstance(size, (int, np.integer)) or size < 1:
-        raise ValueError(f"a training size is a whole number of poses >= 1, got {size!r}")
+    size = whole(size, "a training size", what=" (poses)")
     if size > len(ok):
         raise ValueError(f"training size {size} exceeds the {len(ok)} converged poses of the training "
                          f"set; choose sizes up to {len(ok)} (--sizes, e.g. --sizes "

@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 
+from ._util import whole
 from .processes import spawned_map, worker_count
 
 __all__ = ["fit_mlps", "NearestNeighbor", "Ridge", "MLP", "LocalLinear", "SimulationRefined", "DDPGHER"]
@@ -257,8 +258,7 @@ class LocalLinear(_Learner):
     def fit(self, fingertips, activations):
         from scipy.spatial import cKDTree
 
-        if isinstance(self.k, bool) or not isinstance(self.k, (int, np.integer)) or self.k < 1:
-            raise ValueError(f"k must be a whole number >= 1 (training poses per local fit), got {self.k!r}")
+        whole(self.k, "k", what=" (training poses per local fit)")
         if not (np.isfinite(self.ridge) and self.ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {self.ridge!r}")
         X, Y = _check_xy(fingertips, activations)
@@ -385,9 +385,8 @@ class SimulationRefined(_Learner):
         self.n_jobs = n_jobs
 
     def fit(self, fingertips, activations):
-        from .warmstart import Reservoir, tendon_groups
-
         from .simulator import Simulator
+        from .warmstart import Reservoir, tendon_groups
 
         if not isinstance(self.simulator, Simulator):
             raise ValueError(f"SimulationRefined refines by simulation: its simulator must be a "

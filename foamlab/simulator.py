@@ -18,6 +18,7 @@ import qdldl
 import scipy.sparse as sp
 
 from . import fem
+from ._util import whole
 from .hand import Hand, _max_tension
 from .material import Material
 
@@ -574,9 +575,7 @@ class Simulator:
         a = self._check_activations(activations)
         f = self._check_forces(forces)
         strict = self.strict if strict is None else bool(strict)
-        if max_iter is not None and (isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 1):
-            raise ValueError(f"max_iter must be a whole number >= 1 (Newton iterations per stage), got {max_iter!r}")
-        max_iter = self.max_iter if max_iter is None else int(max_iter)
+        max_iter = self.max_iter if max_iter is None else whole(max_iter, "max_iter", what=" (Newton iterations per stage)")
         if soft_start_force is None:
             soft_start_force = self.soft_start_force
         elif isinstance(soft_start_force, bool) or not (isinstance(soft_start_force, (int, float))

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._util import Pacer, require_file
+from ._util import Pacer, require_file, whole
 
 __all__ = ["PoseSet", "Session", "collect", "GloveMapping", "evaluate_mapping", "teleoperate",
            "LoopStats", "VirtualOperator", "synthetic_session", "compare_pose_sets"]
@@ -92,8 +92,7 @@ class PoseSet:
 
     @classmethod
     def random(cls, tendon_names, n, high=1.0, seed=0):
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"n must be a whole number >= 1 (poses to draw), got {n!r}")
+        n = whole(n, "n", what=" (poses to draw)")
         rng = np.random.default_rng(seed)
         A = high * rng.random((int(n), len(tendon_names)))
         return cls(A, [f"random {i}" for i in range(int(n))], ["random"] * int(n), tendon_names)
@@ -157,9 +156,8 @@ class PoseSet:
     def paper_default(cls, tendon_names, n=120, high=0.6, seed=0):
         """As in the paper: oppositions and grasps, filled up with random poses to ``n``."""
         fixed = cls.oppositions(tendon_names) + cls.grasps(tendon_names)
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < len(fixed):
-            raise ValueError(f"n must be a whole number >= {len(fixed)} (this hand's {len(fixed)} oppositions "
-                             f"and grasps, filled up with random poses), got {n!r}")
+        n = whole(n, "n", len(fixed), f" (this hand's {len(fixed)} oppositions and grasps, filled up with "
+                                      f"random poses)")
         return fixed if n == len(fixed) else fixed + cls.random(tendon_names, n - len(fixed), high=high, seed=seed)
 
     def coverage(self, n_probe=4000, high=1.0, seed=0) -> float:

@@ -48,7 +48,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import mocap
-from ._util import read_json, write_json
+from ._util import read_json, whole, write_json
 from .identify import HandModel, Parameters, VIA_LIMIT
 from .validation import Protocol
 
@@ -254,8 +254,7 @@ class VirtualLab:
     def write_session(self, folder, n_trials: int = 5, progress: bool = False, out_label=None) -> list:
         """Record ``n_trials`` trials into ``folder`` as ``trial_K.c3d`` (SYNTHETIC) plus
         ``session.json`` (what was made, how, and the truth). Returns the C3D paths."""
-        if isinstance(n_trials, bool) or not isinstance(n_trials, (int, np.integer)) or n_trials < 1:
-            raise ValueError(f"n_trials must be a whole number >= 1 (the paper recorded 5), got {n_trials!r}")
+        n_trials = whole(n_trials, "n_trials", what=" (the paper recorded 5)")
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         bar = None

@@ -48,9 +48,9 @@ def test_learning_curve_rows_and_bad_sizes(sets):
     with pytest.raises(ValueError, match="exceeds"):
         ik.learning_curve(train, test.fingertips, sim, ["nn"], sizes=(10_000,), progress=None)
     for bad in (0, -5):          # before: latency's 0 meant every pose, -5 all but the last five
-        with pytest.raises(ValueError, match="a training size is a whole number of poses >= 1"):
+        with pytest.raises(ValueError, match="a training size must be a whole number >= 1"):
             ik.learning_curve(train, test.fingertips, sim, ["nn"], sizes=(bad,), progress=None)
-        with pytest.raises(ValueError, match="a training size is a whole number of poses >= 1"):
+        with pytest.raises(ValueError, match="a training size must be a whole number >= 1"):
             ik.query_latency(train, test.fingertips[:1], sim, size=bad)
     with pytest.raises(ValueError, match="unknown method"):
         ik.learning_curve(train, test.fingertips, sim, ["magic"], progress=None)
