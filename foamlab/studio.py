@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._util import widget_action
+from ._util import positive, whole, widget_action
 from .anatomy import finger_frames, frame_map
 from .hand import Hand
 from .live import LiveSolver
@@ -113,8 +113,13 @@ class RoutingStudio:
         if converted:
             self.routing = self.routing.with_patch_model("affine")
         self._base = hand
-        self.patch_radius = float(patch_radius)
-        self.max_contraction = float(max_contraction)
+        self.patch_radius = positive(patch_radius, "patch_radius", "m; 0.003 is 3 mm") if patch_radius else 0.0
+        if self.patch_radius > 0.05:
+            raise ValueError(f"patch_radius must be 0..0.05 m (0.003 is 3 mm), got {patch_radius!r}")
+        self.max_contraction = positive(max_contraction, "max_contraction", "a fraction of the rest length")
+        if self.max_contraction > 1:
+            raise ValueError(f"max_contraction must lie in (0, 1], got {max_contraction!r}")
+        whole(height, "height", 50, " (pixels)")
         self.simulator_options = dict(simulator_options or {})
         self.hand = hand.with_routing(self.routing) if hand.routing is None or converted else hand
         self.scene = HandScene(self.hand, height=height)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._util import positive, whole
 from .hand import Hand
 from .handview import Drag, HandView, Pick, tendon_points_of
 
@@ -88,7 +89,8 @@ class HandScene:
             raise ValueError(f"offset must be three finite numbers in m, got {offset!r}")
         if not 0.0 < float(opacity) <= 1.0:
             raise ValueError(f"opacity must lie in (0, 1], got {opacity!r}")
-        self.view = HandView(height=int(height)) if view is None else view
+        positive(tip_radius, "tip_radius", "m; 0.003 is 3 mm")
+        self.view = HandView(height=whole(height, "height", 50, " (pixels)")) if view is None else view
         if opacity < 1.0:
             self.view.foam_opacity = float(opacity)
         self.prefix = prefix.strip("/")

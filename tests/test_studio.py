@@ -34,6 +34,17 @@ def test_finger_frames_of_the_shipped_hand_and_estimated_ones_agree(four_finger)
     np.testing.assert_allclose(R @ given["finger1"].tip + t, given["finger3"].tip, atol=1e-12)
 
 
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(patch_radius=-0.003), "patch_radius must be a positive number"),
+    (dict(patch_radius=3.0), "patch_radius must be 0..0.05 m"),       # millimetres given as metres
+    (dict(max_contraction=1.5), "max_contraction must lie in"),
+    (dict(height=0), "height must be a whole number >= 50"),
+])
+def test_a_studio_refuses_settings_it_cannot_use(four_finger, kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        RoutingStudio(four_finger, **kwargs)
+
+
 def test_mirror_makes_the_lateral_twin(studio):
     studio.tendon_list.value = "finger1_left"
     new = studio.mirror()

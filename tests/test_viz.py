@@ -70,6 +70,10 @@ def test_bad_input_is_reported(four_finger):
         HandScene(four_finger, view=scene.view)
     with pytest.raises(ValueError, match="offset"):
         HandScene(four_finger, offset=(0, 0))
+    with pytest.raises(ValueError, match="tip_radius must be a positive number"):
+        HandScene(four_finger, tip_radius=-1)
+    with pytest.raises(ValueError, match="height must be a whole number >= 50"):
+        HandScene(four_finger, height=0)
 
 
 def test_picks_and_drags_reach_the_scene_in_its_own_frame(four_finger):
