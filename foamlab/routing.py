@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["ViaPoint", "TendonRoute", "Routing", "Embedding", "SEGMENT_KINDS", "DEFAULT_SPACING",
+__all__ = ["ViaPoint", "TendonRoute", "Routing", "Embedding", "SEGMENT_KINDS", "DEFAULT_SPACING", "MAX_PATCH_RADIUS",
            "DEFAULT_PATCH_RADIUS", "PATCH_MODELS"]
 
 SEGMENT_KINDS = ("straight", "geodesic")
@@ -48,6 +48,8 @@ DEFAULT_SPACING = 1.0e-3
 #: new tendons spread each via point's pull over the skin within this radius (m); 0 binds
 #: a via point to its triangle only (Routing.from_hand keeps node-bound tendons as they were)
 DEFAULT_PATCH_RADIUS = 3.0e-3
+#: the largest patch radius a via point may pull on (m): larger is a unit mistake (3 mm is 0.003)
+MAX_PATCH_RADIUS = 0.05
 #: how a patch binds its via point (module docstring): "affine" (weights that reproduce the
 #: point; objective) or "offset" (routings saved before 2026-12-22: a rest offset fixed in space)
 PATCH_MODELS = ("affine", "offset")
@@ -668,8 +670,8 @@ class Routing:
             raise ValueError(f"tendon {name!r}: unknown segment kind {bad[0]!r}; use one of {SEGMENT_KINDS}")
         if not 0 < route.max_contraction <= 1:
             raise ValueError(f"tendon {name!r}: max_contraction must lie in (0, 1], got {route.max_contraction}")
-        if not (np.isfinite(route.patch_radius) and 0 <= route.patch_radius <= 0.05):
-            raise ValueError(f"tendon {name!r}: patch_radius must be 0..0.05 m, got {route.patch_radius} "
+        if not (np.isfinite(route.patch_radius) and 0 <= route.patch_radius <= MAX_PATCH_RADIUS):
+            raise ValueError(f"tendon {name!r}: patch_radius must be 0..{MAX_PATCH_RADIUS} m, got {route.patch_radius} "
                              f"(it is in metres: 3 mm is 0.003)")
         for i, v in enumerate(route.via):
             if not 0 <= v.face < len(self.faces):

@@ -575,7 +575,10 @@ class Simulator:
         a = self._check_activations(activations)
         f = self._check_forces(forces)
         strict = self.strict if strict is None else bool(strict)
-        max_iter = self.max_iter if max_iter is None else whole(max_iter, "max_iter", what=" (Newton iterations per stage)")
+        if max_iter is None:
+            max_iter = self.max_iter
+        else:
+            max_iter = whole(max_iter, "max_iter", what=" (Newton iterations per stage)")
         if soft_start_force is None:
             soft_start_force = self.soft_start_force
         elif isinstance(soft_start_force, bool) or not (isinstance(soft_start_force, (int, float))

@@ -21,12 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._util import positive, whole, widget_action
+from ._util import positive, widget_action
 from .anatomy import finger_frames, frame_map
 from .hand import Hand
 from .live import LiveSolver
 from .motions import Recorder
-from .routing import Routing
+from .routing import MAX_PATCH_RADIUS, Routing
 from .simulator import Simulator
 from .viz import HandScene
 
@@ -114,12 +114,11 @@ class RoutingStudio:
             self.routing = self.routing.with_patch_model("affine")
         self._base = hand
         self.patch_radius = positive(patch_radius, "patch_radius", "m; 0.003 is 3 mm") if patch_radius else 0.0
-        if self.patch_radius > 0.05:
-            raise ValueError(f"patch_radius must be 0..0.05 m (0.003 is 3 mm), got {patch_radius!r}")
+        if self.patch_radius > MAX_PATCH_RADIUS:
+            raise ValueError(f"patch_radius must be 0..{MAX_PATCH_RADIUS} m (0.003 is 3 mm), got {patch_radius!r}")
         self.max_contraction = positive(max_contraction, "max_contraction", "a fraction of the rest length")
         if self.max_contraction > 1:
             raise ValueError(f"max_contraction must lie in (0, 1], got {max_contraction!r}")
-        whole(height, "height", 50, " (pixels)")
         self.simulator_options = dict(simulator_options or {})
         self.hand = hand.with_routing(self.routing) if hand.routing is None or converted else hand
         self.scene = HandScene(self.hand, height=height)
