@@ -1,7 +1,17 @@
 """foamlab: design, simulate and control tendon-driven soft foam robot hands.
 
 A workbook reproducing and extending Schlagenhauf et al., "Control of Tendon-Driven
-Soft Foam Robot Hands" (Humanoids 2018).
+Soft Foam Robot Hands" (Humanoids 2018). One subpackage per chapter, from the bottom up:
+
+- :mod:`foamlab.model`: material, hand, tendon routing and its embedding, finger frames
+- :mod:`foamlab.sim`: energy kernels, the equilibrium solver, warm starts, processes
+- :mod:`foamlab.hands`: the shipped hands, meshing, surfaces, scans and their builders
+- :mod:`foamlab.view`: the 3D view, its scene and live solving
+- :mod:`foamlab.design`: the design studio, posing, workspaces, motions, routing optimisation
+- :mod:`foamlab.lab`: the lab bench (hardware, pose sets, sessions, glove mapping, teleoperation)
+- :mod:`foamlab.validation`: the validation against motion capture, identification
+- :mod:`foamlab.ik`: datasets, inverse-kinematics learners and their evaluation
+- :mod:`foamlab.fabrication`: moulds, foam, sewing guides, servo sizing
 
 >>> import foamlab
 >>> hand = foamlab.hands.four_finger()
@@ -9,22 +19,18 @@ Soft Foam Robot Hands" (Humanoids 2018).
 """
 import importlib as _importlib
 
-from .material import Material
-from .hand import Hand
-from .simulator import Simulator, SolveResult, SolverError
-from . import hands, meshing
+from foamlab import hands
+from foamlab.model.hand import Hand
+from foamlab.model.material import Material
+from foamlab.sim.simulator import Simulator, SolveResult, SolverError
 
-__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "meshing", "viz",
-           "handview", "live", "datasets", "learners", "ik", "rl", "hardware", "teleop", "keyframes",
-           "labwidgets", "fabrication", "routing", "studio", "posing", "workspace", "motions", "mocap", "validation",
-           "virtual_lab", "identify", "routing_optimisation"]
 __version__ = "0.1.0"
 
-# heavier chapters (widgets, scikit-learn, torch, Dask, stable-baselines3, pyserial) load on first use
-_LAZY = {"viz", "handview", "live", "datasets", "learners", "ik", "rl", "bench", "hardware", "teleop",
-         "keyframes", "labwidgets", "fabrication", "routing", "studio", "posing",
-         "workspace", "motions", "mocap", "validation", "virtual_lab", "identify",
-         "routing_optimisation"}
+__all__ = ["Material", "Hand", "Simulator", "SolveResult", "SolverError", "hands", "model", "sim", "view",
+           "design", "lab", "validation", "ik", "fabrication", "bench", "__version__"]
+
+# the chapters above the simulator (widgets, scikit-learn, torch, Dask, pyserial) load on first use
+_LAZY = {"model", "sim", "view", "design", "lab", "validation", "ik", "fabrication", "bench", "cli"}
 
 
 def __dir__():

@@ -26,8 +26,12 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
-from . import hands
-from .simulator import Simulator, _max_nodal
+from foamlab.browser import JupyterLab, LabPage, chromium_path
+from foamlab.hands import catalogue as hands
+from foamlab.ik import datasets
+from foamlab.sim import fem
+from foamlab.sim.simulator import Simulator, max_nodal
+from foamlab.view.scene import HandScene
 
 __all__ = ["plain_newton", "run_benchmark", "main"]
 
@@ -48,7 +52,6 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
     n_ten = sim._tendon_hess.size
     rows_t, cols_t = blocks.coo_rows[n_elem:n_elem + n_ten], blocks.coo_cols[n_elem:n_elem + n_ten]
     pin_dof = (3 * sim._pins[:, None] + np.arange(3)).ravel()
-    from . import fem
 
     for it in range(1, max_iter + 1):
         grad = np.zeros_like(x)
@@ -60,7 +63,7 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
         E += Et + 0.5 * sim.pin_stiffness * np.sum(d * d) - np.sum(loads * x)
         grad[sim._pins] += sim.pin_stiffness * d
         grad -= loads
-        res = _max_nodal(grad)
+        res = max_nodal(grad)
         if res <= sim.force_tol:
             return x, it - 1, True
         rows = np.concatenate([rows_e, rows_t, pin_dof])
@@ -186,8 +189,6 @@ def run_benchmark(n_solves=20, n_steps=100, n_baseline=5, seed=0, linear_solver=
 
 
 def _dataset_rate(n, seed, linear_solver, hand="four_finger"):
-    from . import datasets
-
     datasets._RESERVOIRS.clear()            # start empty, as a fresh worker does
     t0 = time.perf_counter()
     ds = datasets.generate(hand, n, seed=seed, progress=False,
@@ -200,8 +201,6 @@ def _dataset_rate(n, seed, linear_solver, hand="four_finger"):
 
 def view_figures():
     """What one pose update costs on the wire: messages and bytes (per surface vertex)."""
-    from .viz import HandScene
-
     hand = hands.four_finger()
     scene = HandScene(hand)
     sent = []
@@ -215,8 +214,8 @@ def view_figures():
 _BENCH_NOTEBOOK = {
     "cells": [{"cell_type": "code", "metadata": {}, "execution_count": None, "outputs": [], "source":
                "import foamlab\nfrom IPython.display import display\n"
-               "hand = foamlab.hands.four_finger()\nscene = foamlab.viz.HandScene(hand, max_tension=50.0)\n"
-               "panel = foamlab.live.TendonPanel(foamlab.Simulator(hand), scene)\n"
+               "hand = foamlab.hands.four_finger()\nscene = foamlab.view.scene.HandScene(hand, max_tension=50.0)\n"
+               "panel = foamlab.view.live.TendonPanel(foamlab.Simulator(hand), scene)\n"
                "display(scene.view, panel.widget)"}],
     "metadata": {"kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"}},
     "nbformat": 4, "nbformat_minor": 5}
@@ -228,8 +227,6 @@ def browser_figures(presses=20, drag_seconds=2.0):
     delay from releasing the mouse to the last pose drawn."""
     import tempfile
     from pathlib import Path
-
-    from ._lab import JupyterLab, LabPage, chromium_path
 
     if chromium_path() is None:
         raise RuntimeError("the browser figures need Chromium (apt-get install chromium)")

@@ -3,7 +3,7 @@ import pytest
 from PIL import Image
 
 import foamlab
-from foamlab.meshing import box_mesh
+from foamlab.hands.meshing import box_mesh
 
 
 @pytest.fixture(scope="session")

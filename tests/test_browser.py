@@ -13,7 +13,7 @@ from PIL import Image
 import foamlab
 
 pytest.importorskip("playwright.sync_api", reason="playwright is not installed (see environment.txt)")
-from foamlab._lab import JupyterLab, LabPage, chromium_path  # noqa: E402
+from foamlab.browser import JupyterLab, LabPage, chromium_path  # noqa: E402
 
 from conftest import foam_fraction  # noqa: E402
 
@@ -327,8 +327,8 @@ def test_errors_finds_a_failed_widget_scrolled_far_out_of_view(lab):
 SLOW_MODULE_VIEW = '''import time
 import numpy as np
 import foamlab
-from foamlab.handview import HandView, _ESM
-from foamlab.viz import HandScene
+from foamlab.view.handview import HandView, _ESM
+from foamlab.view.scene import HandScene
 
 class SlowToLoad(HandView):
     """The view's module made to take 3 s to load, as on a busy page: anywidget gives a

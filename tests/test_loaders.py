@@ -10,10 +10,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from foamlab import teleop
+from foamlab.lab import teleop
 from foamlab._util import write_json
-from foamlab.hardware import GloveCalibration, TendonCalibration
-from foamlab.keyframes import Keyframes
+from foamlab.lab.hardware import GloveCalibration, TendonCalibration
+from foamlab.model.keyframes import Keyframes
 
 
 # ----------------------------------------------------------------- JSON files
@@ -118,7 +118,7 @@ def test_an_interrupted_save_leaves_the_previous_file_whole(tmp_path):
     path = tmp_path / "tendons.json"
     script = textwrap.dedent(f"""
         import resource, signal
-        from foamlab.hardware import TendonCalibration
+        from foamlab.lab.hardware import TendonCalibration
         TendonCalibration([6000], [7000]).save({str(path)!r})
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (200, resource.RLIM_INFINITY))

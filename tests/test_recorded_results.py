@@ -11,7 +11,7 @@ import pytest
 
 import foamlab
 from foamlab import ik
-from foamlab.datasets import Dataset, sample_activations
+from foamlab.ik.datasets import Dataset, sample_activations
 
 DATA = Path(foamlab.hands.DATA_DIR)
 RECORDED = sorted(DATA.glob("ik_fig9_*.json")) + sorted(DATA.glob("ik_table_*.json"))
@@ -77,7 +77,7 @@ def test_the_shipped_ddpg_policies_are_the_recorded_runs(anthropomorphic_train):
     sim = foamlab.Simulator(foamlab.hands.anthropomorphic())
     make, _ = ik.METHODS["ddpg_her"]
     for path in POLICIES:
-        policy = foamlab.learners.DDPGHER.load_policy(path, sim)
+        policy = foamlab.ik.learners.DDPGHER.load_policy(path, sim)
         assert path == ik.policy_path(path.parent, policy.steps_, policy.seed)
         goals = anthropomorphic_train.fingertips[:policy.steps_]
         assert policy.run_key_ == make(sim, policy.seed, policy.steps_)._run_key(goals), path.name

@@ -25,13 +25,13 @@ Example
 >>> sorted(fab.SERVOS)
 ['HS-311', 'XL430-W250', 'XM430-W350']
 """
-from .bom import BillOfMaterials, bill_of_materials
-from .foam import FLEXFOAM_IT_X, FoamMix, FoamProduct, foam_to_mix
-from .mould import DEFAULT_BED, Mould, MouldError, MouldPart, mould, undercut_area
-from .quality import quality_report, refinement_study
-from .sewing import SewingGuide, sewing_guide, tendon_fingers
-from .sizing import (SERVOS, Servo, ServoSizing, TendonDemands, force_limit_effect, limited_simulator,
-                     size_servo, sizing_table, tendon_demands)
+from foamlab.fabrication.bom import BillOfMaterials, bill_of_materials
+from foamlab.fabrication.foam import FLEXFOAM_IT_X, FoamMix, FoamProduct, foam_to_mix
+from foamlab.fabrication.mould import DEFAULT_BED, Mould, MouldError, MouldPart, mould, undercut_area
+from foamlab.fabrication.quality import quality_report, refinement_study
+from foamlab.fabrication.sewing import SewingGuide, sewing_guide, tendon_fingers
+from foamlab.fabrication.sizing import (SERVOS, Servo, ServoSizing, TendonDemands, force_limit_effect,
+                                        limited_simulator, size_servo, sizing_table, tendon_demands)
 
 __all__ = ["mould", "Mould", "MouldPart", "MouldError", "undercut_area", "DEFAULT_BED",
            "FoamProduct", "FoamMix", "foam_to_mix", "FLEXFOAM_IT_X",

@@ -17,7 +17,15 @@ import time
 import warnings
 from pathlib import Path
 
-from .._util import write_json
+from foamlab._util import write_json
+from foamlab.fabrication.bom import bill_of_materials
+from foamlab.fabrication.mould import mould
+from foamlab.fabrication.quality import EXTENDED_LEVELS, REFINEMENT_LEVELS, refinement_study
+from foamlab.fabrication.sewing import sewing_guide
+from foamlab.fabrication.sizing import (SERVOS, force_limit_effect, limited_simulator, size_servo,
+                                        sizing_table, tendon_demands)
+from foamlab.hands.catalogue import get
+from foamlab.sim.simulator import Simulator
 
 
 def _floats(text, n, what):
@@ -31,8 +39,6 @@ def _floats(text, n, what):
 
 
 def _mould(args):
-    from .mould import mould
-
     bed = None if args.bed == "none" else _floats(args.bed, 3, "bed")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -52,9 +58,6 @@ def _mould(args):
 
 
 def _sizing(args):
-    from ..hands import get
-    from ..simulator import Simulator
-    from .sizing import SERVOS, force_limit_effect, limited_simulator, size_servo, sizing_table, tendon_demands
 
     sim = Simulator(get(args.hand))
     t0 = time.perf_counter()
@@ -85,10 +88,6 @@ def _sizing(args):
 
 
 def _bom(args):
-    from ..hands import get
-    from ..simulator import Simulator
-    from .bom import bill_of_materials
-    from .sizing import size_servo, tendon_demands
 
     hand = get(args.hand)
     sizing = None
@@ -109,8 +108,6 @@ def _bom(args):
 
 
 def _sewing(args):
-    from .sewing import sewing_guide
-
     guide = sewing_guide(args.hand, args.out, stitch=args.stitch, formats=tuple(args.formats.split(",")))
     for p in guide.files:
         print(f"wrote {p}")
@@ -118,8 +115,6 @@ def _sewing(args):
 
 def _refinement(args):
     import json
-
-    from .quality import EXTENDED_LEVELS, REFINEMENT_LEVELS, refinement_study
 
     levels = EXTENDED_LEVELS if args.extended else REFINEMENT_LEVELS
     study = refinement_study(levels, activation=args.activation,

@@ -25,7 +25,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .foam import FLEXFOAM_IT_X, FoamProduct, foam_to_mix
+from foamlab.fabrication.foam import FLEXFOAM_IT_X, FoamProduct, foam_to_mix
+from foamlab.fabrication.mould import mould as make_mould
+from foamlab.hands.catalogue import get
 
 __all__ = ["bill_of_materials", "BillOfMaterials", "PLA_DENSITY"]
 
@@ -85,8 +87,6 @@ def bill_of_materials(hand, *, mould=None, sizing=None, foam: FoamProduct = FLEX
     >>> round(bom.figures["skin_area_m2"] * 1e4), bom.figures["n_tendons"]
     (341, 10)
     """
-    from ..hands import get
-    from .mould import mould as make_mould
 
     hand = get(hand)
     seam_allowance = _length(seam_allowance, "seam_allowance")

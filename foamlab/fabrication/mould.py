@@ -40,9 +40,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .._util import positive, replacing
-from ..hand import Hand
-from ..meshing import check_surface
+from foamlab._util import positive, replacing, write_json
+from foamlab.hands.catalogue import get
+from foamlab.hands.meshing import check_surface
+from foamlab.model.hand import Hand
+from foamlab.view.scene import HandScene, HandView
 
 __all__ = ["mould", "Mould", "MouldPart", "MouldError", "undercut_area", "DEFAULT_BED"]
 
@@ -167,8 +169,6 @@ class Mould:
         >>> [p.name for p in m.export(tempfile.mkdtemp())]
         ['mould_lower.stl', 'mould_upper.stl', 'mould.json']
         """
-        from .._util import write_json
-
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         paths = []
@@ -182,10 +182,8 @@ class Mould:
         return paths
 
     def preview(self, hand: Hand | None = None, explode: float = 0.02):
-        """A :class:`foamlab.viz.HandScene` with the hand and the parts pulled apart by
+        """A :class:`foamlab.view.scene.HandScene` with the hand and the parts pulled apart by
         ``explode`` m along the pull direction (display it, or its ``.view``)."""
-        from ..viz import HandScene, HandView
-
         d = self.pull_direction
         scene = None if hand is None else HandScene(hand)
         view = HandView() if scene is None else scene.view
@@ -227,7 +225,7 @@ def _to_manifold(mesh: trimesh.Trimesh):
                               tri_verts=np.ascontiguousarray(mesh.faces, np.uint32)))
     if m.status() != mf.Error.NoError or m.is_empty():
         raise MouldError(f"the hand's surface is not a closed 2-manifold for manifold3d ({m.status()}); "
-                         f"repair it (foamlab.meshing.check_surface says what is wrong)")
+                         f"repair it (foamlab.hands.meshing.check_surface says what is wrong)")
     return m
 
 
@@ -484,7 +482,7 @@ def mould(hand_or_surface, *, wall: float = 0.010, parting=None, keys: int = 4,
     ----------
     hand_or_surface : a :class:`~foamlab.Hand`, a hand name or file (see
         :func:`foamlab.hands.get`), or a closed surface (trimesh.Trimesh, (vertices,
-        faces) or an STL/OBJ path; checked by :func:`foamlab.meshing.check_surface`).
+        faces) or an STL/OBJ path; checked by :func:`foamlab.hands.meshing.check_surface`).
     wall : thickness of the block around the hand's bounding box, m.
     parting : None to choose the plane with the least undercut area; a normal (3,) to
         choose only its level; or (normal, point) for a given plane. The upper part is
@@ -548,7 +546,6 @@ def mould(hand_or_surface, *, wall: float = 0.010, parting=None, keys: int = 4,
     if isinstance(hand_or_surface, Hand) or (isinstance(hand_or_surface, (str, Path))
                                              and not Path(str(hand_or_surface)).suffix.lower()
                                              in (".stl", ".obj", ".ply", ".off")):
-        from ..hands import get
         hand = get(hand_or_surface)
         surface = trimesh.Trimesh(hand.nodes, hand.faces, process=True)
         surface = check_surface(surface, _check_crossings=False)

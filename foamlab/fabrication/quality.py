@@ -1,6 +1,6 @@
 """Mesh quality and mesh convergence: is the hand's mesh good enough to size parts with?
 
-:func:`quality_report` summarises a hand's tets with :mod:`foamlab.meshing`'s measures
+:func:`quality_report` summarises a hand's tets with :mod:`foamlab.hands.meshing`'s measures
 (dihedral angles, radius-edge ratio) and their spread. :func:`refinement_study` meshes
 the same surface three times (TetGen's ``max_volume``: coarser, as shipped, finer; tendons
 routed along the same waypoints), pulls each finger's flexor to activation 1 (50 %
@@ -18,8 +18,12 @@ import time
 
 import numpy as np
 
-from ..hand import Hand
-from ..meshing import _dihedral_angles, _radius_edge, mesh_quality
+from foamlab.hands.builders.four_finger import build as build_four_finger
+from foamlab.hands.catalogue import four_finger, get
+from foamlab.hands.meshing import dihedral_angles, mesh_quality, radius_edge_ratio
+from foamlab.model.hand import Hand
+from foamlab.model.routing import Routing
+from foamlab.sim.simulator import Simulator
 
 __all__ = ["quality_report", "refinement_study", "SHIPPED_MAX_VOLUME", "REFINEMENT_LEVELS", "EXTENDED_LEVELS"]
 
@@ -44,13 +48,11 @@ def quality_report(hand) -> dict:
     >>> r["n_tets"], round(r["min_dihedral_deg"], 1), r["tets_below_10_deg"] < 0.05 * r["n_tets"]
     (3311, 2.2, True)
     """
-    from ..hands import get
-
     hand = get(hand)
     X = hand.nodes[hand.tets]
     q = mesh_quality(hand.nodes, hand.tets)
-    worst = _dihedral_angles(X).min(axis=1)
-    ratio = _radius_edge(X)
+    worst = dihedral_angles(X).min(axis=1)
+    ratio = radius_edge_ratio(X)
     return {"n_nodes": q.n_nodes, "n_tets": q.n_tets, "min_dihedral_deg": q.min_dihedral_deg,
             "max_dihedral_deg": q.max_dihedral_deg, "max_radius_edge": q.max_radius_edge,
             "median_radius_edge": float(np.median(ratio)), "median_min_dihedral_deg": float(np.median(worst)),
@@ -60,8 +62,6 @@ def quality_report(hand) -> dict:
 
 
 def _flexor_displacements(hand: Hand, activation: float, **simulator_options):
-    from ..simulator import Simulator
-
     sim = Simulator(hand, **simulator_options)
     rest = hand.rest_fingertips()
     out, converged = {}, True
@@ -88,15 +88,15 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
         shipped, x3 finer).
     activation : the flexors' activation.
     build : ``build(max_volume) -> Hand`` (default
-        :func:`foamlab.hands.build_four_finger`; at the shipped level the shipped hand
+        :func:`foamlab.hands.builders.four_finger.build`; at the shipped level the shipped hand
         itself is used, which that builder reproduces exactly).
     patch_radius : None (default): each mesh's own node-bound tendons, routed along the
         same waypoints; a radius in m: the shipped hand's tendons as a design (via points
-        where its nodes are) carried to every mesh (:meth:`foamlab.routing.Routing.transfer`),
+        where its nodes are) carried to every mesh (:meth:`foamlab.model.routing.Routing.transfer`),
         each via point pulling on a patch of that radius, so the tendons are the same on
         every mesh and only the foam's resolution changes.
     max_tension : a tendon force limit (N) for every level, or None.
-    patch_model : how the patches bind their via points (:data:`foamlab.routing.PATCH_MODELS`;
+    patch_model : how the patches bind their via points (:data:`foamlab.model.routing.PATCH_MODELS`;
         "offset" repeats studies recorded before 2026-12-22).
 
     Returns
@@ -108,10 +108,10 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
     Example
     -------
     >>> import foamlab
-    >>> from foamlab.meshing import box_mesh
+    >>> from foamlab.hands.meshing import box_mesh
     >>> def finger(v):
     ...     import trimesh
-    ...     nodes, tets, _ = foamlab.meshing.tetrahedralize(trimesh.creation.box((0.016, 0.016, 0.08)),
+    ...     nodes, tets, _ = foamlab.hands.meshing.tetrahedralize(trimesh.creation.box((0.016, 0.016, 0.08)),
     ...                                                     max_volume=v, open_slivers=False)
     ...     nodes = nodes + (0, 0, 0.04)
     ...     side = np.nonzero(np.isclose(nodes[:, 0], -0.008))[0]
@@ -122,8 +122,6 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
     >>> sorted(study["levels"]), study["converged"]
     (['coarse', 'fine'], True)
     """
-    from ..hands import build_four_finger, four_finger
-
     if levels is not None and not isinstance(levels, dict):
         raise ValueError(f"levels must be a dict {{label: max_volume in m^3}} (or None for the default "
                          f"levels), got {type(levels).__name__}")
@@ -134,8 +132,6 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
         raise ValueError(f"activation must lie in (0, 1], got {activation!r}")
     design = None
     if patch_radius is not None:
-        from ..routing import Routing
-
         if not (np.isfinite(patch_radius) and 0 < patch_radius <= 0.05):
             raise ValueError(f"patch_radius must be 0..0.05 m (3 mm is 0.003), got {patch_radius!r}")
         design = Routing.from_hand(four_finger() if build is None else build(SHIPPED_MAX_VOLUME))

@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .._util import replacing
-from ..hand import Hand
+from foamlab._util import replacing
+from foamlab.hands.catalogue import get
+from foamlab.model.hand import Hand
 
 __all__ = ["sewing_guide", "SewingGuide", "Panel", "tendon_fingers"]
 
@@ -354,8 +355,6 @@ def sewing_guide(hand, folder=None, *, stitch: float = 0.005, formats=("svg", "p
     >>> sorted(g.panels), g.files
     (['finger1', 'finger2', 'finger3', 'finger4'], [])
     """
-    from ..hands import get
-
     hand = get(hand)
     if not (isinstance(stitch, (int, float)) and math.isfinite(stitch) and 0 < stitch < 0.1):
         raise ValueError(f"stitch must be a spacing in m between 0 and 0.1 (e.g. 0.005 for 5 mm), got {stitch!r}")

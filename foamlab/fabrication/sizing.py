@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..simulator import Simulator
+from foamlab.sim.simulator import Simulator
 
 __all__ = ["Servo", "SERVOS", "TendonDemands", "ServoSizing", "tendon_demands", "size_servo",
            "sizing_table", "limited_simulator", "force_limit_effect", "KGF_CM"]
@@ -57,7 +57,7 @@ class Servo:
 
 SERVOS = {
     "HS-311": Servo(
-        name="Hitec HS-311 (hobby servo)", controller="Pololu Maestro (foamlab.hardware.MaestroServos)",
+        name="Hitec HS-311 (hobby servo)", controller="Pololu Maestro (foamlab.lab.hardware.MaestroServos)",
         stall_torque=3.5 * KGF_CM, voltage=6.0,
         # 40 degrees per 400 us from neutral; the Maestro's default range 992..2000 us
         # (foamlab's MAESTRO_LIMITS) is +-504 us around 1496 us: about 100 degrees
@@ -68,7 +68,7 @@ SERVOS = {
         note="the travel is what the Maestro's default pulse range gives; a wider range (set in the Maestro "
              "Control Center, up to the servo's end stops) allows a smaller pulley"),
     "XL430-W250": Servo(
-        name="ROBOTIS Dynamixel XL430-W250-T", controller="U2D2 / Protocol 2.0 (foamlab.hardware.DynamixelServos)",
+        name="ROBOTIS Dynamixel XL430-W250-T", controller="U2D2 / Protocol 2.0 (foamlab.lab.hardware.DynamixelServos)",
         stall_torque=1.4, voltage=11.1, angular_range=2 * math.pi,
         source="ROBOTIS e-Manual, XL430-W250 specifications (emanual.robotis.com/docs/en/dxl/x/xl430-w250/): "
                "stall torque 1.0 N m at 9.0 V, 1.4 N m at 11.1 V, 1.5 N m at 12.0 V; position control "
@@ -76,7 +76,7 @@ SERVOS = {
         note="extended position control mode (multi-turn) allows a smaller pulley; foamlab's driver uses "
              "position control mode (one turn)"),
     "XM430-W350": Servo(
-        name="ROBOTIS Dynamixel XM430-W350-T/R", controller="U2D2 / Protocol 2.0 (foamlab.hardware.DynamixelServos)",
+        name="ROBOTIS Dynamixel XM430-W350-T/R", controller="U2D2 / Protocol 2.0 (foamlab.lab.hardware.DynamixelServos)",
         stall_torque=4.1, voltage=12.0, angular_range=2 * math.pi,
         source="ROBOTIS e-Manual, XM430-W350 specifications (emanual.robotis.com/docs/en/dxl/x/xm430-w350/): "
                "stall torque 3.8 N m at 11.1 V, 4.1 N m at 12.0 V, 4.8 N m at 14.8 V; position control "
@@ -137,7 +137,7 @@ def tendon_demands(sim: Simulator, *, samples: int = 32, seed: int = 0, slack: f
     Example
     -------
     >>> import foamlab
-    >>> from foamlab.meshing import box_mesh
+    >>> from foamlab.hands.meshing import box_mesh
     >>> nodes, tets = box_mesh((0.016, 0.016, 0.08), (2, 2, 8))           # one foam finger
     >>> side = np.nonzero(np.isclose(nodes[:, 0], 0) & np.isclose(nodes[:, 1], 0.008))[0]
     >>> finger = foamlab.Hand.from_arrays(nodes, tets, pins=np.nonzero(nodes[:, 2] < 1e-9)[0],

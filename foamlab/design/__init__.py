@@ -1,0 +1,8 @@
+"""Design: the tendon design studio and the tools behind it (chapter README: ``foamlab/design/README.md``).
+
+- :mod:`~foamlab.design.studio`: edit a routing by clicking on the hand
+- :mod:`~foamlab.design.posing`: poke the foam, or find the tendons that reach a pose
+- :mod:`~foamlab.design.workspace`: where a routing can take each fingertip
+- :mod:`~foamlab.design.motions`: record, play back and export motions
+- :mod:`~foamlab.design.routing_optimisation`: move via points so the hand reaches poses
+"""

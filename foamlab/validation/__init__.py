@@ -1,0 +1,10 @@
+"""Validation against motion capture (chapter README: ``foamlab/validation/README.md``).
+
+- :mod:`~foamlab.validation.compare`: the paper's protocol, measurements, simulation, Figs. 6-7
+  (its names are this package's: ``foamlab.validation.Protocol``, ``...measure``, ...)
+- :mod:`~foamlab.validation.mocap`: C3D / Vicon CSV trials, markers, registration
+- :mod:`~foamlab.validation.identify`: fit the simulator's parameters to measurements
+- :mod:`~foamlab.validation.virtual_lab`: a SYNTHETIC capture of a simulated "physical" hand
+"""
+from foamlab.validation.compare import *  # noqa: F401,F403
+from foamlab.validation.compare import __all__
