@@ -3,6 +3,7 @@ messages that name the file and say what to do), a fixed-rate pacer, a number ch
 widget callbacks that say when they fail."""
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import numbers
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "whole",
+__all__ = ["CommandParser", "check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "whole",
            "widget_action", "status_html"]
 
 
@@ -263,3 +264,39 @@ def check_extent(size: float, scale: float = 1.0, what: str = "the surface") -> 
                  else f"pass scale={scale * factor:g} if that is what the coordinates need")
     raise ValueError(f"{what} is {_length_text(size)} across{after}: foamlab expects metres and "
                      f"parts {_length_text(MIN_SIZE)}..{_length_text(MAX_SIZE)} across; {guess}")
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Descriptions as written, and every option's default in its help line."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "%(default)" in text or "default" in text or not action.option_strings \
+                or any(action.default is v for v in (None, False, True, argparse.SUPPRESS)):
+            return text
+        return f"{text} (default: %(default)s)".lstrip()
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of every ``foamlab`` command: ``--help`` shows each option's default, and
+    subcommands (``add_subparsers``) are parsers of this kind too.
+
+    Example
+    -------
+    >>> p = CommandParser(prog="foamlab demo")
+    >>> _ = p.add_argument("--seed", type=int, default=0, help="random seed")
+    >>> "random seed (default: 0)" in p.format_help()
+    True
+    """
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        # an option without a help line still shows its default
+        if "help" not in kwargs and args and str(args[0]).startswith("-") \
+                and not any(kwargs.get("default") is v for v in (None, False, True)) \
+                and kwargs.get("action") not in ("help", "version"):
+            kwargs["help"] = "(default: %(default)s)"
+        return super().add_argument(*args, **kwargs)

@@ -1,8 +1,8 @@
 """Benchmark of the equilibrium solver on the four-finger hand (or another: --hand).
 
-    python -m foamlab.bench                 # full run (about a minute)
-    python -m foamlab.bench --quick         # a smoke run
-    python -m foamlab.bench --json out.json
+    foamlab bench                 # full run (about a minute)
+    foamlab bench --quick         # a smoke run
+    foamlab bench --json out.json
 
 Prints, for foamlab's solver and for a plain baseline measured in the same run
 (Newton with a fresh COO -> CSC assembly and ``scipy.sparse.linalg.spsolve`` every
@@ -17,7 +17,6 @@ better as the poses it has solved get denser, so small runs understate it).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import time
@@ -26,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
+from foamlab._util import CommandParser
 from foamlab.browser import JupyterLab, LabPage, chromium_path
 from foamlab.hands import catalogue as hands
 from foamlab.ik import datasets
@@ -299,8 +299,7 @@ def _drag_figures(frames, drag):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m foamlab.bench", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CommandParser(prog="foamlab bench", description=__doc__)
     parser.add_argument("--solves", type=int, default=20, help="solves from rest")
     parser.add_argument("--steps", type=int, default=100, help="slider steps")
     parser.add_argument("--baseline", type=int, default=5, help="solves and steps for the baseline")

@@ -2,7 +2,7 @@
 opened in headless Chromium (Debian's package, driven by Playwright's Python client;
 no browser is downloaded), Run All or cell by cell, keys, clicks and screenshots.
 
-Used by the browser test (tests/test_browser.py) and by ``python -m foamlab.bench
+Used by the browser test (tests/test_browser.py) and by ``foamlab bench
 --browser`` for the slider-to-pixel figures. Not part of the teaching API.
 """
 from __future__ import annotations

@@ -17,7 +17,7 @@ RANK = {"model": 0, "sim": 1, "hands": 2, "view": 2, "design": 3, "lab": 3, "val
         "fabrication": 3}
 # the package's own plumbing: shared helpers below every chapter, the command line and the
 # benchmark (which drive every chapter) above them all
-PLUMBING = {"_util": -1, "bench": 9, "cli": 9, "__main__": 9, "browser": 8}
+PLUMBING = {"_util": -1, "bench": 9, "cli": 9, "__main__": 10, "browser": 8}
 
 
 def modules() -> dict:

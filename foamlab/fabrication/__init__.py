@@ -13,11 +13,11 @@ One idea per module:
 
 Command line (each writes its files and a JSON report into ``--out``)::
 
-    python -m foamlab.fabrication mould  --hand four_finger --out DIR
-    python -m foamlab.fabrication sizing --hand four_finger --out DIR
-    python -m foamlab.fabrication bom    --hand four_finger --out DIR
-    python -m foamlab.fabrication sewing --hand four_finger --out DIR
-    python -m foamlab.fabrication refinement --out data/four_finger_refinement.json
+    foamlab fabricate mould  --hand four_finger --out DIR
+    foamlab fabricate sizing --hand four_finger --out DIR
+    foamlab fabricate bom    --hand four_finger --out DIR
+    foamlab fabricate sewing --hand four_finger --out DIR
+    foamlab fabricate refinement --out data/four_finger_refinement.json
 
 Example
 -------

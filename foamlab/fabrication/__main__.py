@@ -1,23 +1,22 @@
 """Command line of :mod:`foamlab.fabrication`.
 
-    python -m foamlab.fabrication mould  --hand four_finger --out DIR   # STL parts + mould.json
-    python -m foamlab.fabrication sizing --hand four_finger --out DIR   # sizing.json
-    python -m foamlab.fabrication bom    --hand four_finger --out DIR   # bom.json, bom.csv, bom.md
-    python -m foamlab.fabrication sewing --hand four_finger --out DIR   # sewing_FINGER.svg/.pdf
-    python -m foamlab.fabrication refinement --out data/four_finger_refinement.json
+    foamlab fabricate mould  --hand four_finger --out DIR   # STL parts + mould.json
+    foamlab fabricate sizing --hand four_finger --out DIR   # sizing.json
+    foamlab fabricate bom    --hand four_finger --out DIR   # bom.json, bom.csv, bom.md
+    foamlab fabricate sewing --hand four_finger --out DIR   # sewing_FINGER.svg/.pdf
+    foamlab fabricate refinement --out data/four_finger_refinement.json
 
 ``--hand`` takes a built-in name or a hand file (see ``foamlab.hands.get``). Every JSON file
 is written atomically (a temporary file, then renamed).
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 import warnings
 from pathlib import Path
 
-from foamlab._util import write_json
+from foamlab._util import CommandParser, write_json
 from foamlab.fabrication.bom import bill_of_materials
 from foamlab.fabrication.mould import mould
 from foamlab.fabrication.quality import EXTENDED_LEVELS, REFINEMENT_LEVELS, refinement_study
@@ -121,7 +120,7 @@ def _refinement(args):
                              patch_radius=None if args.patch_mm is None else args.patch_mm * 1e-3,
                              max_tension=args.max_tension, patch_model=args.patch_model)
     path = write_json(Path(args.out), "foamlab-refinement-study",
-                      {**study, "made_by": "python -m foamlab.fabrication " + " ".join(args.argv)})
+                      {**study, "made_by": "foamlab fabricate " + " ".join(args.argv)})
     print(json.dumps({k: {"n_nodes": v["n_nodes"], "displacement_mm": v["displacement_mm"],
                           "max_difference_percent": v["max_difference_percent"]}
                       for k, v in study["levels"].items()}, indent=1))
@@ -129,9 +128,9 @@ def _refinement(args):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m foamlab.fabrication",
-                                     description="Moulds, servo sizing, bill of materials and sewing templates "
-                                                 "for a foam hand.")
+    parser = CommandParser(prog="foamlab fabricate",
+                           description="Moulds, servo sizing, bill of materials and sewing templates "
+                           "for a foam hand.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p, out_help="output folder"):

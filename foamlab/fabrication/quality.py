@@ -7,7 +7,7 @@ routed along the same waypoints), pulls each finger's flexor to activation 1 (50
 contraction) and compares the fingertip displacements: how far the answer moves when
 the mesh is refined.
 
-    python -m foamlab.fabrication refinement --out data/four_finger_refinement.json
+    foamlab fabricate refinement --out data/four_finger_refinement.json
 
 records the study of the shipped four-finger hand (5 s on 2 cores; ``--extended`` adds
 two finer meshes, a minute and a half more); notebook 01 reads that file.

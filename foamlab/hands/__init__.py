@@ -9,6 +9,6 @@ makes smooth procedural surfaces, :mod:`~foamlab.hands.scans` brings in your own
 """
 from foamlab.hands.catalogue import *  # noqa: F401,F403  (the catalogue is the chapter's face)
 from foamlab.hands.catalogue import __all__ as _catalogue_all
-from foamlab.hands import meshing
+from foamlab.hands import assembly, build, builders, catalogue, meshing, scans, surfaces
 
-__all__ = list(_catalogue_all) + ["meshing"]
+__all__ = list(_catalogue_all) + ["assembly", "build", "builders", "catalogue", "meshing", "scans", "surfaces"]

@@ -3,16 +3,16 @@ procedural hands also their surface, as STL and as the exact float64 ``NAME_surf
 A hand file that already holds the same hand to float rounding is kept as it is, so
 the datasets keyed by its digest stay valid on a machine that rounds differently.
 
-    python -m foamlab.hands.build                          # the four-finger hand
-    python -m foamlab.hands.build --hand anthropomorphic   # gripper, three_finger, or all
+    foamlab hands build                          # the four-finger hand
+    foamlab hands build --hand anthropomorphic   # gripper, three_finger, or all
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
+from foamlab._util import CommandParser
 from foamlab.hands.builders import BUILDERS
 from foamlab.hands.catalogue import DATA_DIR, reproducible_surface
 from foamlab.model.hand import Hand
@@ -63,8 +63,8 @@ def _kept_hand(hand, path):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m foamlab.hands.build",
-                                     description="Build a shipped hand's mesh and routing and save it.")
+    parser = CommandParser(prog="foamlab hands build",
+                           description="Build a shipped hand's mesh and routing and save it.")
     parser.add_argument("--hand", choices=HANDS + ("all",), default="four_finger")
     parser.add_argument("--out", default=None, help="hand file (default: data/<hand>.json)")
     parser.add_argument("--max-volume", type=float, default=None, help="largest tet volume, m^3")

@@ -8,8 +8,8 @@ manifold3d, tets with TetGen, tendons snapped to surface nodes), which is how th
 :func:`anthropomorphic` loads ``data/anthropomorphic.json``, built by
 :func:`foamlab.hands.builders.anthropomorphic.build` (smooth SDF surface, TetGen, a skin routing):
 
-    python -m foamlab.hands.build --hand four_finger
-    python -m foamlab.hands.build --hand anthropomorphic     # also gripper, three_finger, all
+    foamlab hands build --hand four_finger
+    foamlab hands build --hand anthropomorphic     # also gripper, three_finger, all
 """
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def _shipped(name):
     path = DATA_DIR / f"{name}.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; rebuild it with "
-                                f"`python -m foamlab.hands.build --hand {name}`")
+                                f"`foamlab hands build --hand {name}`")
     return Hand.load(path)
 
 

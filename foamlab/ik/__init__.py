@@ -8,4 +8,7 @@
 - :mod:`~foamlab.ik.ordering`: why our Fig. 9 ranks the learners differently
 """
 from foamlab.ik.evaluation import *  # noqa: F401,F403
-from foamlab.ik.evaluation import __all__
+from foamlab.ik import datasets, evaluation, learners, ordering, rl
+from foamlab.ik.evaluation import __all__ as _evaluation_all
+
+__all__ = list(_evaluation_all) + ["datasets", "evaluation", "learners", "ordering", "rl"]

@@ -22,13 +22,12 @@ converged flag, iterations and residual of every pose, with metadata. It
 
 Command line::
 
-    python -m foamlab.ik.datasets --hand four_finger --n 100000 --seed 0 --out data/ff.npz
+    foamlab datasets --hand four_finger --n 100000 --seed 0 --out data/ff.npz
 
 Every pose in such a file is simulated, not measured: ``metadata["source"]`` says so.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
@@ -43,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from foamlab import __version__
+from foamlab._util import CommandParser
 from foamlab.hands import catalogue as hands
 from foamlab.hands.catalogue import BUILT_IN
 from foamlab.model.hand import Hand
@@ -165,7 +165,7 @@ class Dataset:
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"no dataset file {path}: check the path, or make it with "
-                                    f"`python -m foamlab.ik.datasets --out {path} ...`")
+                                    f"`foamlab datasets --out {path} ...`")
         try:
             with np.load(path, allow_pickle=False) as z:
                 stored = {k: z[k] for k in z.files}
@@ -610,9 +610,8 @@ def _assemble(A, chunks, results, manifest, seconds, solved, n_workers, schedule
 def main(argv=None):
     # by module, not __main__ (as under `python -m`), so the workers' names pickle and print right
     datasets = importlib.import_module("foamlab.ik.datasets")
-    parser = argparse.ArgumentParser(prog="python -m foamlab.ik.datasets",
-                                     description="Simulate random poses of a foam hand.",
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = CommandParser(prog="foamlab datasets",
+                           description="Simulate random poses of a foam hand.")
     parser.add_argument("--hand", default="four_finger",
                         help="a built-in hand (foamlab.hands.available()) or a hand file (.json)")
     parser.add_argument("--n", type=int, required=True, help="number of poses")

@@ -7,14 +7,13 @@ in sequence from one large dataset (as in the paper's Fig. 9) and over seeds.
 
 Command line::
 
-    python -m foamlab.ik compare --train TRAIN.npz --test TEST.npz --sizes 100,300,1000 \\
+    foamlab ik compare --train TRAIN.npz --test TEST.npz --sizes 100,300,1000 \\
         --methods nn,ridge,mlp,local_linear,refined --seeds 3 --out results/ik
 
 writes ``results.json``, ``results.csv`` and ``fig9.png`` into ``--out``.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import csv
 import json
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from foamlab._util import whole
+from foamlab._util import CommandParser, whole
 from foamlab.hands import catalogue as hands
 from foamlab.ik import learners as L
 from foamlab.ik.datasets import Dataset
@@ -790,17 +789,13 @@ def _latency(args):
 def main(argv=None):
     # by module, not __main__ (as under `python -m`), so the workers' names pickle and print right
     ik = importlib.import_module("foamlab.ik.evaluation")
-    parser = argparse.ArgumentParser(prog="python -m foamlab.ik",
-                                     description="Inverse kinematics: compare learners by re-simulation.")
+    parser = CommandParser(prog="foamlab ik",
+                           description="Inverse kinematics: compare learners by re-simulation.")
     sub = parser.add_subparsers(dest="command", required=True)
-    fmt = argparse.ArgumentDefaultsHelpFormatter
-    c = sub.add_parser("compare", help="learning curves of several methods (Fig. 9)", formatter_class=fmt)
-    f = sub.add_parser("fit", help="only fit and store models (in parallel) for a later compare",
-                       formatter_class=fmt)
-    m = sub.add_parser("merge", help="join comparisons of the same data run in separate folders",
-                       formatter_class=fmt)
-    q = sub.add_parser("latency", help="time simulation-refined IK one query at a time",
-                       formatter_class=fmt)
+    c = sub.add_parser("compare", help="learning curves of several methods (Fig. 9)")
+    f = sub.add_parser("fit", help="only fit and store models (in parallel) for a later compare")
+    m = sub.add_parser("merge", help="join comparisons of the same data run in separate folders")
+    q = sub.add_parser("latency", help="time simulation-refined IK one query at a time")
     q.add_argument("--train", required=True, help="training dataset (.npz from foamlab.ik.datasets)")
     q.add_argument("--test", required=True, help="held-out dataset: its converged poses' fingertips are the targets")
     q.add_argument("--size", type=int, default=None, help="fit on the first SIZE training poses (default: all)")

@@ -319,7 +319,7 @@ class SimulationRefined(_Learner):
     against 1.46 s (median 1.25, 30 % under 1 s; 0.0065 mm, at most 0.056) for the
     refinement before (tolerance 10 um, no tension hold, slack tendons lifted by 1e-6
     in activation, whose solve took 7 Newton steps); with a 10 um tolerance 1.10 s,
-    0.0035 mm. Run alone (``python -m foamlab.ik latency``, three runs) 1.04-1.15 s:
+    0.0035 mm. Run alone (``foamlab ik latency``, three runs) 1.04-1.15 s:
     this VM's speed varies by a tenth from run to run. Four-finger hand (60 targets,
     2,000 poses): 0.19 s against 0.30 s, 0.011 mm mean against 0.0045.
 

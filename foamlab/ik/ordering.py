@@ -24,21 +24,21 @@ rerunning a command skips the rows it finds, so an interrupted run goes on.
 
 Command line (the recorded runs are in the README's "The ordering experiment")::
 
-    python -m foamlab.ik.ordering supervised --train TRAIN.npz --test TEST.npz \\
+    foamlab ik ordering supervised --train TRAIN.npz --test TEST.npz \\
         --sizes 1000,10000 --targets 200 --out results/ordering/four_finger_full
-    python -m foamlab.ik.ordering ddpg --train TRAIN.npz --test TEST.npz --budget 10000 \\
+    foamlab ik ordering ddpg --train TRAIN.npz --test TEST.npz --budget 10000 \\
         --targets 100 --setups all --out results/ordering/four_finger_ddpg
-    python -m foamlab.ik.ordering table results/ordering/*
+    foamlab ik ordering table results/ordering/*
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
+from foamlab._util import CommandParser
 from foamlab.ik import learners as L
 from foamlab.ik.datasets import Dataset
 from foamlab.ik.evaluation import METHODS, dataset_hand, evaluate
@@ -342,7 +342,7 @@ def markdown_table(rows) -> str:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m foamlab.ik.ordering", description=__doc__.split("\n\n")[0])
+    parser = CommandParser(prog="foamlab ik ordering", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("supervised", "ddpg"):
         p = sub.add_parser(name)

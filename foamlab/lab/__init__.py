@@ -7,3 +7,6 @@
 A motion's keyframes (:mod:`foamlab.model.keyframes`) are the model's: the design studio
 records them and the bench plays them.
 """
+from foamlab.lab import hardware, teleop, widgets
+
+__all__ = ["hardware", "teleop", "widgets"]

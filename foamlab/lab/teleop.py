@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from foamlab._util import Pacer, require_file, whole
+from foamlab._util import CommandParser, Pacer, require_file, whole
 from foamlab.hands import catalogue as hands
 from foamlab.lab.hardware import CALIBRATION_POSES, CyberGlove, CyberGloveEmulator, guided_calibration
 from foamlab.lab.hardware.glove import sensor_names
@@ -844,10 +844,8 @@ def teleoperate(glove, mapping, servos=None, simulator=None, scene=None, duratio
 
 
 def main(argv=None):
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m foamlab.lab.teleop",
-                                     description="Lab-bench sessions (synthetic ones included).")
+    parser = CommandParser(prog="foamlab lab",
+                           description="Lab-bench sessions (synthetic ones included).")
     sub = parser.add_subparsers(dest="command", required=True)
     syn = sub.add_parser("synthetic", help="make a SYNTHETIC glove session with the virtual operator")
     syn.add_argument("--out", required=True, help="session file to write (.sqlite)")

@@ -5,6 +5,7 @@
 - :mod:`~foamlab.sim.warmstart`: guesses for a new equilibrium from solved ones
 - :mod:`~foamlab.sim.processes`: independent solves shared out to local processes
 """
+from foamlab.sim import fem, processes, simulator, warmstart
 from foamlab.sim.simulator import Simulator, SolveResult, SolverError
 
-__all__ = ["Simulator", "SolveResult", "SolverError"]
+__all__ = ["Simulator", "SolveResult", "SolverError", "fem", "processes", "simulator", "warmstart"]

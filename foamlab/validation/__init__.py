@@ -7,4 +7,7 @@
 - :mod:`~foamlab.validation.virtual_lab`: a SYNTHETIC capture of a simulated "physical" hand
 """
 from foamlab.validation.compare import *  # noqa: F401,F403
-from foamlab.validation.compare import __all__
+from foamlab.validation import compare, identify, mocap, protocol, virtual_lab
+from foamlab.validation.compare import __all__ as _compare_all
+
+__all__ = list(_compare_all) + ["compare", "identify", "mocap", "protocol", "virtual_lab"]

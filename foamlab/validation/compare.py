@@ -21,7 +21,7 @@ with the simulated ones: 0.626 cm mean error over all fingers and levels. Here:
 
 Command line (writes ``errors.csv``, ``errors.json``, ``fig6.png``, ``fig7.png``)::
 
-    python -m foamlab.validation --hand four_finger --trials data/synthetic_mocap/*.c3d --out results/validation
+    foamlab validate --hand four_finger --trials data/synthetic_mocap/*.c3d --out results/validation
 
 Example
 -------
@@ -32,7 +32,6 @@ Example
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -45,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from foamlab._util import CommandParser
 from foamlab.hands.catalogue import get
 from foamlab.sim.simulator import Simulator
 from foamlab.validation import mocap
@@ -456,10 +456,10 @@ def run(trials, hand="four_finger", out=None, *, markers=None, protocol=None, ca
 
 
 def main(argv=None) -> int:
-    """``python -m foamlab.validation --hand four_finger --trials FILES... --out DIR``."""
-    parser = argparse.ArgumentParser(prog="python -m foamlab.validation",
-                                     description="The paper's validation (Sec. V-B) on motion-capture trials: "
-                                                 "error table (CSV, JSON) and Figs. 6 and 7 (PNG).")
+    """``foamlab validate --hand four_finger --trials FILES... --out DIR``."""
+    parser = CommandParser(prog="foamlab validate",
+                           description="The paper's validation (Sec. V-B) on motion-capture trials: "
+                           "error table (CSV, JSON) and Figs. 6 and 7 (PNG).")
     parser.add_argument("--hand", default="four_finger", help="built-in hand name or hand file (.json)")
     parser.add_argument("--trials", nargs="+", required=True, help="C3D or Vicon CSV files of the protocol")
     parser.add_argument("--out", required=True, help="folder for errors.csv, errors.json, fig6.png, fig7.png")

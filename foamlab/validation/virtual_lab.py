@@ -25,7 +25,7 @@ and :meth:`VirtualLab.write_session` writes real C3D files (labelled SYNTHETIC i
 parameters: FOAMLAB:SOURCE, MANUFACTURER:SOFTWARE) and ``session.json`` with the truth
 (the parameters an identification should find). The shipped session was made with::
 
-    python -m foamlab.validation.virtual_lab --hand four_finger --trials 5 --seed 0 --out data/synthetic_mocap
+    foamlab virtual-lab --hand four_finger --trials 5 --seed 0 --out data/synthetic_mocap
 
 Example
 -------
@@ -38,7 +38,6 @@ True
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -48,7 +47,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from foamlab import __version__
-from foamlab._util import read_json, whole, write_json
+from foamlab._util import CommandParser, read_json, whole, write_json
 from foamlab.hands.catalogue import get
 from foamlab.validation import mocap
 from foamlab.validation.compare import Protocol
@@ -60,7 +59,7 @@ __all__ = ["Perturbations", "VirtualLab", "SYNTHETIC", "SESSION_FORMAT", "load_t
 #: the label every file and figure of the virtual lab carries
 SYNTHETIC = "SYNTHETIC: made by foamlab.validation.virtual_lab; no instrument measured it"
 SESSION_FORMAT = "foamlab-virtual-lab-session"
-COMMAND = "python -m foamlab.validation.virtual_lab --hand {hand} --trials {trials} --seed {seed} --out {out}"
+COMMAND = "foamlab virtual-lab --hand {hand} --trials {trials} --seed {seed} --out {out}"
 
 
 @dataclass
@@ -282,14 +281,14 @@ def load_truth(folder, hand) -> tuple:
     """(truth Parameters, the session dict) of a session written by :meth:`VirtualLab.write_session`."""
     hand = get(hand)
     doc = read_json(Path(folder) / "session.json", SESSION_FORMAT, "virtual-lab session", lambda d: d,
-                    remedy="write the session again with python -m foamlab.validation.virtual_lab")
+                    remedy="write the session again with foamlab virtual-lab")
     return Parameters.from_dict(doc["truth"]["parameters"], hand.tendon_names), doc
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m foamlab.validation.virtual_lab",
-                                     description="Record the validation protocol in the virtual lab: SYNTHETIC "
-                                                 "C3D trials and session.json (with the truth).")
+    parser = CommandParser(prog="foamlab virtual-lab",
+                           description="Record the validation protocol in the virtual lab: SYNTHETIC "
+                           "C3D trials and session.json (with the truth).")
     parser.add_argument("--hand", default="four_finger", help="built-in hand name or hand file")
     parser.add_argument("--trials", type=int, default=5, help="number of trials (default 5, as in the paper)")
     parser.add_argument("--seed", type=int, default=0)

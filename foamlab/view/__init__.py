@@ -4,3 +4,6 @@
 - :mod:`~foamlab.view.scene`: :class:`~foamlab.view.scene.HandScene`, a hand drawn in it
 - :mod:`~foamlab.view.live`: sliders that solve as they move, with a status line
 """
+from foamlab.view import handview, live, scene
+
+__all__ = ["handview", "live", "scene"]

@@ -161,14 +161,14 @@ def test_mould_refuses_bad_input_with_clear_messages(tmp_path):
 
 def test_mould_command_line_writes_stl_parts_and_a_report(tmp_path):
     out = tmp_path / "mould"
-    done = subprocess.run([sys.executable, "-m", "foamlab.fabrication", "mould", "--hand", "four_finger",
+    done = subprocess.run([sys.executable, "-m", "foamlab", "fabricate", "mould", "--hand", "four_finger",
                            "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in out.iterdir()) == ["mould.json", "mould_lower.stl", "mould_upper.stl"]
     report = json.loads((out / "mould.json").read_text())
     assert abs(report["cavity_error"]) < 0.01 and all(p["watertight"] and p["fits_bed"] for p in report["parts"])
     assert trimesh.load(out / "mould_upper.stl").is_watertight
-    bad = subprocess.run([sys.executable, "-m", "foamlab.fabrication", "mould", "--hand", "nope",
+    bad = subprocess.run([sys.executable, "-m", "foamlab", "fabricate", "mould", "--hand", "nope",
                           "--out", str(out)], capture_output=True, text=True, cwd=REPO, timeout=120)
     assert bad.returncode == 2 and "unknown hand 'nope'" in bad.stderr
 

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 import foamlab
-from foamlab.hands.builders import anthropomorphic
+from foamlab.hands.builders import BUILDERS, anthropomorphic
 from foamlab import hands
 from foamlab.hands import surfaces
 from foamlab.model.routing import Routing
@@ -257,19 +257,14 @@ def test_from_surface_refuses_what_it_cannot_repair(tmp_path):
 
 @pytest.mark.parametrize("name", ["gripper", "three_finger"])
 def test_shipped_procedural_hands_rebuild_to_float_rounding(name):
-    import importlib
-
-    module = importlib.import_module(f"foamlab.{name}")
-    assert module.build().differences(hands.get(name), atol=1e-12) == []
+    assert BUILDERS[name].build().differences(hands.get(name), atol=1e-12) == []
 
 
 @pytest.mark.parametrize("name", ["gripper", "three_finger", "anthropomorphic"])
 def test_the_sdf_surfaces_are_the_shipped_surfaces(name):
     """The SDF and its relaxation still make the surface the shipped hand was meshed from:
     the same triangles, every vertex within 1e-14 m (float rounding is about 1e-17)."""
-    import importlib
-
-    made = importlib.import_module(f"foamlab.{name}").surface(hands.get(name).metadata["edge_length"])
+    made = BUILDERS[name].surface(hands.get(name).metadata["edge_length"])
     shipped = hands.shipped_surface(name)
     assert np.array_equal(made.faces, shipped.faces)
     assert np.abs(made.vertices - shipped.vertices).max() < 1e-14

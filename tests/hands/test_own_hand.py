@@ -86,12 +86,12 @@ def test_command_lines_take_a_hand_file(tmp_path, finger):
     hand_file = finger.save(tmp_path / "my_hand.json")
     train, test = tmp_path / "train.npz", tmp_path / "test.npz"
     for out, n, seed in ((train, 12, 0), (test, 3, 1)):
-        done = subprocess.run([sys.executable, "-m", "foamlab.ik.datasets", "--hand", str(hand_file), "--n", str(n),
+        done = subprocess.run([sys.executable, "-m", "foamlab", "datasets", "--hand", str(hand_file), "--n", str(n),
                                "--seed", str(seed), "--high", "0.5", "--out", str(out), "--no-progress"],
                               capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
     assert Dataset.load(train).metadata["hand_digest"] == finger.digest()
-    done = subprocess.run([sys.executable, "-m", "foamlab.ik", "compare", "--train", str(train), "--test",
+    done = subprocess.run([sys.executable, "-m", "foamlab", "ik", "compare", "--train", str(train), "--test",
                            str(test), "--sizes", "12", "--methods", "nn", "--seeds", "1", "--out",
                            str(tmp_path / "ik"), "--hand", str(hand_file)], capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
@@ -191,12 +191,12 @@ def test_too_large_sizes_say_which_option(tmp_path):
     train, test = tmp_path / "train.npz", tmp_path / "test.npz"
     generate("four_finger", 30, seed=0, high=0.3, out=train, progress=False)
     generate("four_finger", 2, seed=1, high=0.3, out=test, progress=False)
-    done = subprocess.run([sys.executable, "-m", "foamlab.ik", "compare", "--train", str(train), "--test",
+    done = subprocess.run([sys.executable, "-m", "foamlab", "ik", "compare", "--train", str(train), "--test",
                            str(test), "--methods", "nn", "--out", str(tmp_path / "ik")],
                           capture_output=True, text=True)
     assert done.returncode == 2
     assert "--sizes" in done.stderr and "30 converged poses" in done.stderr
-    helped = subprocess.run([sys.executable, "-m", "foamlab.ik", "compare", "--help"], capture_output=True,
+    helped = subprocess.run([sys.executable, "-m", "foamlab", "ik", "compare", "--help"], capture_output=True,
                             text=True)
     assert "default: 100,300,1000" in " ".join(helped.stdout.split())
 
@@ -228,7 +228,7 @@ def test_a_hand_name_with_a_dot_keeps_it(tmp_path, finger):
 
 def test_rerunning_the_command_says_it_solved_nothing(tmp_path):
     out = tmp_path / "ds.npz"
-    cmd = [sys.executable, "-m", "foamlab.ik.datasets", "--n", "3", "--high", "0.2", "--out", str(out),
+    cmd = [sys.executable, "-m", "foamlab", "datasets", "--n", "3", "--high", "0.2", "--out", str(out),
            "--no-progress"]
     assert "wrote" in subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
     again = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
@@ -263,7 +263,7 @@ def test_resuming_with_other_workers_keeps_the_parts(tmp_path, finger, monkeypat
 
 def test_tab_completion_finds_the_lazy_chapters():
     names = dir(foamlab)
-    for chapter in ("datasets", "learners", "ik", "hardware", "teleop"):
+    for chapter in ("model", "sim", "view", "design", "lab", "validation", "ik", "fabrication", "bench"):
         assert chapter in names
 
 

@@ -134,7 +134,7 @@ def test_a_saved_chunk_is_forgotten_by_the_cluster(monkeypatch):
 
 def test_command_line(tmp_path):
     out = tmp_path / "cli.npz"
-    subprocess.run([sys.executable, "-m", "foamlab.ik.datasets", "--n", "3", "--seed", "0", "--high", "0.2",
+    subprocess.run([sys.executable, "-m", "foamlab", "datasets", "--n", "3", "--seed", "0", "--high", "0.2",
                     "--out", str(out), "--no-progress"], check=True, capture_output=True, timeout=300)
     ds = Dataset.load(out)
     assert ds.activations.shape == (3, 10) and ds.converged.all()
@@ -152,7 +152,7 @@ def test_a_finished_dataset_is_never_overwritten_by_accident(tmp_path):
 
 
 def test_command_line_errors_are_short_and_clear(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "foamlab.ik.datasets", "--n", "3", "--out", str(tmp_path / "x.csv")],
+    run = subprocess.run([sys.executable, "-m", "foamlab", "datasets", "--n", "3", "--out", str(tmp_path / "x.csv")],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 2 and "must be an .npz path" in run.stderr and "Traceback" not in run.stderr
 

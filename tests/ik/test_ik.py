@@ -210,7 +210,7 @@ def test_compare_command_writes_json_csv_png(tmp_path):
     generate("four_finger", 40, seed=0, high=0.4, out=train, progress=False)
     generate("four_finger", 5, seed=1, high=0.4, out=test, progress=False)
     out = tmp_path / "ik"
-    subprocess.run([sys.executable, "-m", "foamlab.ik", "compare", "--train", str(train), "--test", str(test),
+    subprocess.run([sys.executable, "-m", "foamlab", "ik", "compare", "--train", str(train), "--test", str(test),
                     "--sizes", "20,40", "--methods", "nn,ridge", "--seeds", "1", "--out", str(out)],
                    check=True, capture_output=True, timeout=600)
     rows = json.loads((out / "results.json").read_text())["rows"]
@@ -247,7 +247,7 @@ def test_fit_command_stores_models_that_compare_reuses(tmp_path):
     generate("four_finger", 20, seed=0, high=0.3, out=train, progress=False)
     generate("four_finger", 2, seed=1, high=0.3, out=test, progress=False)
     models = tmp_path / "models"
-    subprocess.run([sys.executable, "-m", "foamlab.ik", "fit", "--train", str(train), "--methods", "mlp",
+    subprocess.run([sys.executable, "-m", "foamlab", "ik", "fit", "--train", str(train), "--methods", "mlp",
                     "--sizes", "10,20", "--seeds", "2", "--jobs", "2", "--models", str(models)],
                    check=True, capture_output=True, timeout=600)
     assert len(list(models.glob("mlp_*.pkl"))) == 4
@@ -263,7 +263,7 @@ def test_seeds_run_apart_then_merge(tmp_path):
     for seed in (0, 1):
         ik.compare(train, test, tmp_path / f"s{seed}", ["nn", "mlp"], [15], n_seeds=1, first_seed=seed,
                    progress=None)
-    subprocess.run([sys.executable, "-m", "foamlab.ik", "merge", "--out", str(tmp_path / "all"),
+    subprocess.run([sys.executable, "-m", "foamlab", "ik", "merge", "--out", str(tmp_path / "all"),
                     str(tmp_path / "s0"), str(tmp_path / "s1")], check=True, capture_output=True, timeout=300)
     rows = json.loads((tmp_path / "all" / "results.json").read_text())["rows"]
     assert [(r["method"], r["seed"]) for r in rows] == [("nn", 0), ("mlp", 0), ("mlp", 1)]
@@ -297,12 +297,12 @@ def test_latency_times_single_queries_and_writes_them(sets, tmp_path):
     train_path, test_path = tmp_path / "train.npz", tmp_path / "test.npz"
     train.save(train_path)
     test.save(test_path)
-    done = subprocess.run([sys.executable, "-m", "foamlab.ik", "latency", "--train", str(train_path),
+    done = subprocess.run([sys.executable, "-m", "foamlab", "ik", "latency", "--train", str(train_path),
                            "--test", str(test_path), "--targets", "2", "--out", str(tmp_path / "lat.json")],
                           capture_output=True, text=True, check=True)
     assert "2 queries, one at a time" in done.stdout
     record = json.loads((tmp_path / "lat.json").read_text())
     assert len(record["seconds"]) == 2 and record["metadata"]["test_digest"]
-    bad = subprocess.run([sys.executable, "-m", "foamlab.ik", "latency", "--train", str(train_path),
+    bad = subprocess.run([sys.executable, "-m", "foamlab", "ik", "latency", "--train", str(train_path),
                           "--test", str(test_path), "--targets", "0"], capture_output=True, text=True)
     assert bad.returncode == 2 and "--targets must be at least 1" in bad.stderr

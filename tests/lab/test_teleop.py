@@ -35,7 +35,7 @@ def test_pose_sets_have_the_papers_kinds_and_a_coverage_measure():
     with pytest.raises(ValueError, match="n must be a whole number >= 7"):   # its 7 fixed poses
         teleop.PoseSet.paper_default(NAMES, n=3)
     assert len(teleop.PoseSet.paper_default(NAMES, n=7)) == 7
-    cli = subprocess.run([sys.executable, "-m", "foamlab.lab.teleop", "synthetic", "--out", "x.sqlite", "--poses", "3"],
+    cli = subprocess.run([sys.executable, "-m", "foamlab", "lab", "synthetic", "--out", "x.sqlite", "--poses", "3"],
                          capture_output=True, text=True)
     assert cli.returncode == 2 and "--poses: n must be a whole number >= 7" in cli.stderr
 

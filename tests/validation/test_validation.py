@@ -72,7 +72,7 @@ def test_the_virtual_lab_writes_synthetic_c3d_with_occlusions(finger, session):
     lab, folder, paths = session
     assert [p.name for p in paths] == [f"trial_{k}.c3d" for k in range(1, 6)]
     doc = json.loads((folder / "session.json").read_text())
-    assert doc["source"].startswith("SYNTHETIC") and "python -m foamlab.validation.virtual_lab" in doc["command"]
+    assert doc["source"].startswith("SYNTHETIC") and "foamlab virtual-lab" in doc["command"]
     assert doc["truth"]["parameters"]["youngs_modulus"] == pytest.approx(0.8 * 3e6)
     trial = mocap.load(paths[0])
     params = trial.metadata["parameters"]

@@ -40,7 +40,7 @@ fingertips (:func:`foamlab.design.workspace.opposition`).
 
 Frame: z from the wrist toward the fingertips, +y the palm side, +x the thumb's side.
 
-    python -m foamlab.hands.build --hand anthropomorphic
+    foamlab hands build --hand anthropomorphic
 """
 from __future__ import annotations
 

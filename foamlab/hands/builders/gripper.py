@@ -7,7 +7,7 @@ Four tendons: a flexor on each finger's inner face (toward the other finger) and
 extensor on its outer face, each leaving the skin on the base's top face beside its
 finger, where a tube takes it to its servo. A grasp is both flexors pulled together: the tips meet in the middle.
 
-    python -m foamlab.hands.build --hand gripper
+    foamlab hands build --hand gripper
 """
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ with narrower joints) rises from its rim. Seven tendons: a flexor (inner face, t
 centre) and an extensor (outer face) per finger, and one on the side of finger 1 for
 sideways motion. Flexors leave the skin on the palm's top face, the others down its rim.
 
-    python -m foamlab.hands.build --hand three_finger
+    foamlab hands build --hand three_finger
 """
 from __future__ import annotations
 
