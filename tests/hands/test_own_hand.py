@@ -267,17 +267,17 @@ def test_tab_completion_finds_the_lazy_chapters():
         assert chapter in names
 
 
-def test_the_readme_own_hand_example_runs(tmp_path, monkeypatch):
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
-    section = readme.split("### Your own hand", 1)[1]
+def test_the_hands_readme_own_hand_example_runs(tmp_path, monkeypatch):
+    readme = (Path(__file__).resolve().parents[2] / "foamlab" / "hands" / "README.md").read_text()
+    section = readme.split("## Your own hand", 1)[1]
     scan_code, code = [block.split("```", 1)[0] for block in section.split("```python\n")[1:3]]
     monkeypatch.chdir(tmp_path)
     scan = {}
-    exec(compile(scan_code, "README.md", "exec"), scan)           # from_surface's worked example
+    exec(compile(scan_code, "foamlab/hands/README.md", "exec"), scan)           # from_surface's worked example
     assert scan["hand"].tendon_names == ["index_flexor", "index_extensor", "middle_flexor", "middle_extensor"]
     assert Hand.load(tmp_path / "my_scan.json").digest() == scan["hand"].digest()
     scope = {}
-    exec(compile(code, "README.md", "exec"), scope)
+    exec(compile(code, "foamlab/hands/README.md", "exec"), scope)
     assert scope["res"].converged and scope["hand"].n_tendons == 1
     tip_rest = scope["hand"].rest_fingertips()[0]
     assert scope["res"].fingertip("tip")[0] < tip_rest[0] - 0.005        # the flexor curls it toward -x
