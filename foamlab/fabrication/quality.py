@@ -97,7 +97,7 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
         every mesh and only the foam's resolution changes.
     max_tension : a tendon force limit (N) for every level, or None.
     patch_model : how the patches bind their via points (:data:`foamlab.model.routing.PATCH_MODELS`;
-        "offset" repeats studies recorded before 2026-12-22).
+        "offset" repeats the studies recorded with the offset model).
 
     Returns
     -------

@@ -219,7 +219,7 @@ def from_surface(surface, *, wrist, fingertips, palm_normal, scale: float = 1.0,
     max_hole_edges : holes up to this many boundary edges are filled; larger ones refused.
     max_contraction : of the preset tendons (a flexor and an extensor per finger).
 
-    Example (the worked example of the README: the shipped anthropomorphic surface,
+    Example (the worked example of foamlab/hands/README.md: the shipped anthropomorphic surface,
     rescaled to millimetres, turned and with a small hole, as a scan might come)
     -------
     >>> from foamlab import hands

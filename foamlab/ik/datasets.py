@@ -414,9 +414,8 @@ def generate(hand="four_finger", n=1000, *, seed=0, low=0.0, high=1.0, out=None,
 
 
 #: below this many poses a local cluster costs more than it saves: starting it and
-#: compiling the kernels in each worker took ~13 s on the 2-core machine, about 250
-#: poses of one in-process worker (measured: 100 poses on 2 workers ran at 5.6 poses/s,
-#: in-process at 19)
+#: compiling the kernels in each worker costs about as much as a few hundred poses of
+#: one in-process worker (foamlab/ik/README.md, Measurements)
 SMALL_JOB = 500
 
 

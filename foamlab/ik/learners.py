@@ -310,32 +310,18 @@ class SimulationRefined(_Learner):
     of that kink: a step that would slacken a taut tendon is held where its predicted
     tension (:meth:`foamlab.Simulator.tension_jacobian`) reaches zero, since past it
     the tendon no longer pulls and the Jacobian, which assumes it does, mispredicts.
-    Before, such tendons went slack and taut on alternate steps, and a tail of
-    queries crept to the tolerance in 15-30 steps whose predicted gains never came.
-
-    Measured one query at a time, interleaved target by target, on the idle 2-core
-    VM: 60 held-out anthropomorphic targets, local-linear fitted on 10,000 poses,
-    **0.97 s per query** (median 0.88, 63 % under 1 s; 0.0092 mm mean, at most 0.11)
-    against 1.46 s (median 1.25, 30 % under 1 s; 0.0065 mm, at most 0.056) for the
-    refinement before (tolerance 10 um, no tension hold, slack tendons lifted by 1e-6
-    in activation, whose solve took 7 Newton steps); with a 10 um tolerance 1.10 s,
-    0.0035 mm. Run alone (``python -m foamlab.ik latency``, three runs) 1.04-1.15 s:
-    this VM's speed varies by a tenth from run to run. Four-finger hand (60 targets,
-    2,000 poses): 0.19 s against 0.30 s, 0.011 mm mean against 0.0045.
+    Without the hold, such tendons go slack and taut on alternate steps, and queries
+    creep to the tolerance in many steps whose predicted gains never come (timings:
+    foamlab/ik/README.md, Measurements).
 
     Each query's first solve starts from rest, softened where its tendons would pull
     with more than ``soft_start_force`` (N; :attr:`foamlab.Simulator.soft_start_force`,
     for that solve only; None keeps the simulator's own). Each step's damping is
     Marquardt's plus ``damping_floor`` times the largest column's for every tendon, so
     that a tendon that barely moves the fingertips is not sent across its range by one
-    step.
-    Measured side by side, interleaved, on a loaded machine: on the anthropomorphic
-    hand (30 held-out targets) the cold, softened first solve with this damping took
-    21 % off the mean time per query against the earlier warm start with plain
-    Marquardt damping (1.88 s against 2.39 s; 26 factorisations against 38; errors
-    0.0021 mm mean against 0.0038, at most 0.017 mm against 0.051); on the
-    four-finger hand it cost 4 % on the mean (60 targets, 0.349 s against 0.335 s;
-    the median 4 % lower). Idle, on 60 anthropomorphic targets: 1.56 s against 1.74 s.
+    step. Together these are faster than a warm start with plain Marquardt damping on
+    the anthropomorphic hand and about as fast on the four-finger hand
+    (foamlab/ik/README.md, Measurements).
 
     With ``warm_start`` (on by default only where ``seed_poses`` is given) every pose
     solved is kept (:class:`foamlab.sim.warmstart.Reservoir`, the latest
@@ -343,7 +329,7 @@ class SimulationRefined(_Learner):
     built from them instead. ``seed_poses`` training poses (a random subset, drawn
     with ``seed``) are solved into the reservoir at ``fit``, so that the first
     queries start from good guesses too. Before the soft start this was the faster
-    way (400 seeds: 26 % off against the unseeded warm start); now the cold,
+    way (seeding took a quarter off against the unseeded warm start); now the cold,
     softened first solve is faster (a guess leaves some elements crushed, and
     Newton's first steps from it are cut to 0.1-1 % by the line search).
 
@@ -493,9 +479,8 @@ class SimulationRefined(_Learner):
         # not foamlab.design.posing.gauss_newton: that one keeps tendons that barely move the
         # targets still (uniform damping with a floor, right for posing one fingertip);
         # fitting every fingertip at once needs each tendon to move as far as the linear
-        # model asks. Measured on 12 anthropomorphic targets: gauss_newton with column
-        # scaling needed 3-35 solves and ended up to 0.20 mm away, this loop 3-29 and
-        # at most 0.006 mm
+        # model asks; with gauss_newton's damping the fit needed more solves and ended
+        # farther from the targets (foamlab/design/README.md, Measurements)
         sim = self.simulator
         res = self._first_solve(a)
         lifted = self._taut(a, res)

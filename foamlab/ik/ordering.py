@@ -22,7 +22,7 @@ Every score is a re-simulation of the learner's activations
 (:func:`foamlab.ik.evaluate`). Results are rows of a JSON file written after each row;
 rerunning a command skips the rows it finds, so an interrupted run goes on.
 
-Command line (the recorded runs are in the README's "The ordering experiment")::
+Command line (the recorded runs are in foamlab/ik/README.md, Measurements)::
 
     python -m foamlab.ik.ordering supervised --train TRAIN.npz --test TEST.npz \\
         --sizes 1000,10000 --targets 200 --out results/ordering/four_finger_full

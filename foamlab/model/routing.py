@@ -24,9 +24,8 @@ node (:meth:`Routing.from_hand`).
 Routings saved before 2026-12-22 use the *offset* patch model: the normalised smooth weights
 and a constant c that puts the point back on the skin at rest. That c is fixed in space, so it
 does not turn with the finger: a 1-3 mm offset on a finger curled by 90 degrees moves its via
-point by about as much against the skin, as much as a 5 % contraction shortens a tendon. On
-the shipped anthropomorphic hand at full activation its fingertips then lie 32 mm (mean) from
-those of the same tendons without patches; with affine patches 0.12 mm. Such files load with
+point by about as much against the skin, as much as a 5 % contraction shortens a tendon (the
+shipped hands' figures: foamlab/model/README.md, Measurements). Such files load with
 the model they were made with (their recorded results stay reproducible);
 :meth:`Routing.with_patch_model` converts.
 """

@@ -275,9 +275,8 @@ class Simulator:
         # Newton step that cuts the largest nodal force below ``newton_ratio`` times its
         # old value lets the next step reuse the factor; quasi-Newton steps on a
         # reused factor continue while each cuts it below ``chord_ratio`` times.
-        # 0.8 rather than 0.5 (2026-12-22): 12 % off anthropomorphic solves from rest
-        # (13.2 factorisations instead of 15.2, 12 poses), four-finger ones no slower
-        # (20 cold solves 103 ms median against 107, slider steps 21.9 ms against 22.8)
+        # 0.8 rather than 0.5: fewer factorisations in anthropomorphic solves from rest,
+        # four-finger ones no slower (figures: foamlab/sim/README.md, Measurements)
         self.newton_ratio = 0.8
         self.chord_ratio = 1.0
         #: ... and at most this many quasi-Newton steps in a row
@@ -633,13 +632,13 @@ class Simulator:
         bends to about its final shape in a well-conditioned problem, and the stiff
         tendons only correct it; the answer is the same equilibrium (the last solve
         is the full one, to force_tol). From rest, a cold anthropomorphic solve
-        (contractions of up to 50 %) starts with tendons that would pull with up to
-        3,500 N, and Newton then takes many short steps: softened, 12 such solves took
-        15 factorisations each instead of 49 (0.55 s instead of 1.9 s). A stage that
-        fails ends the softening where it got to: its last iterate, where that has a lower
-        energy than the stage's start (1 of 120 cold anthropomorphic poses measured: 1.5 s
-        instead of 3.0 s, where dropping it made Newton start again from rest and fail,
-        and load continuation finish). Returns (x, work done: iterations,
+        (contractions of up to 50 %) starts with tendons that would pull with
+        kilonewtons, and Newton then takes many short steps; softened, it needs a
+        fraction of the factorisations. A stage that fails ends the softening where it
+        got to: its last iterate, where that has a lower energy than the stage's start
+        (dropping it can make Newton start again from rest and fail, leaving load
+        continuation to finish). Figures: foamlab/sim/README.md, Measurements.
+        Returns (x, work done: iterations,
         factorizations, stages that converged), or (x, None) where no stage is needed."""
         if threshold is None or not self.hand.n_tendons:
             return x, None
@@ -709,10 +708,8 @@ class Simulator:
     def _factor_at(self, res: SolveResult) -> bool:
         """Factor the Hessian at an equilibrium (False if it is not positive
         definite). A warm start from a result whose factor is not the one held does
-        this first, so that its first step is the exact implicit-function predictor.
-        Measured on the four-finger hand, warm starts 0.16 away in activation space:
-        37 ms per solve with the start's own factor, 52 ms with a neighbour's (the
-        priming costs ~3 ms of that)."""
+        this first, so that its first step is the exact implicit-function predictor,
+        which saves more than the priming costs (foamlab/sim/README.md, Measurements)."""
         E, g = self._evaluate(res.x, res.activations, self._loads(res.forces), want_hess=True)
         self._memory = None
         if g is None or not self._try_factorize():
@@ -973,7 +970,7 @@ class Simulator:
                 if abs(E_new - E) <= roundoff and max_nodal(g_new) < res:
                     return x_new, E_new, g_new, alpha   # below round-off: judge by the force
             # halving, not the quadratic's minimum: that cut a fifth of the energy
-            # evaluations of a dataset but took more iterations (12 % slower, 2026-12-22)
+            # evaluations of a dataset but took more iterations, and was slower
             alpha *= 0.5
         return None, None, None, 0.0
 

@@ -193,10 +193,10 @@ def local_linear_weights(offsets, d2, ridge=1e-6):
 
 def solve_warm(sim, a, reservoir, prev=None, warm_radius=np.inf):
     """The first valid guess (no inverted element), then the previous equilibrium,
-    then rest; returns (result, iterations spent on failed tries). Measured on 600
-    poses with contractions up to 100 %: the fitted patchwork inverts an element for
-    3 of 4, the nearest patchwork then works for 9 of 10 of those, and this order
-    doubled the rate.
+    then rest; returns (result, iterations spent on failed tries). At large
+    contractions the fitted patchwork often inverts an element and the nearest
+    patchwork then usually works, which is why they come in this order
+    (foamlab/sim/README.md, Measurements).
 
     Example
     -------

@@ -76,7 +76,7 @@ EDGE_LENGTH = 0.0065
 #: data/ holds the exact surface the shipped hand was meshed from (NAME_surface.npz)
 SHIPS_SURFACE = True
 #: how its patches bind their via points (foamlab.model.routing): "offset", the model it was built
-#: with in 2026-12 and every result recorded from it was made with (the 100k and 1k datasets,
+#: with and every result recorded from it was made with (the 100k and 1k datasets,
 #: its Fig. 9, IK tables, latency table, policies, the ordering experiment). The offset model is
 #: wrong (its rest offsets do not turn with the fingers: fingertips 10-32 mm off); it stays until
 #: those results are re-recorded with "affine". ``hand.routing.with_patch_model("affine")`` now.
