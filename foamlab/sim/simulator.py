@@ -4,9 +4,14 @@
 
     E(x) = E_foam + E_contractile + E_pins - sum_i (m_i g + f_i) . x_i
 
-over the node positions x with Newton's method, as the paper does. The Hessian's
-sparsity pattern and its fill-reducing symbolic analysis are computed once per hand;
-every Newton step only refills numbers and refactors (QDLDL, an LDL^T factorisation).
+over the node positions x with Newton's method, as the paper does. The tendons' points
+are embedded in the mesh (:mod:`foamlab.model.embedding`: barycentric, tetrahedron or
+skin-patch weights on nodes; a tendon through nodes is the special case of weight one).
+The Hessian's sparsity pattern and its fill-reducing symbolic analysis are computed once
+per hand; every Newton step only refills numbers and refactors, by default with CHOLMOD's
+supernodal Cholesky (through cvxopt, ``linear_solver="cholmod"``) or with QDLDL's LDL^T
+(``linear_solver="qdldl"``), and reuses a factorisation for quasi-Newton steps while they
+converge fast.
 """
 from __future__ import annotations
 
