@@ -88,4 +88,5 @@ def main(argv=None) -> int:
         return 2
     _, module, rest = found
     status = importlib.import_module(module).main(rest)
-    return int(status or 0)
+    # a command's main may return what it made (a dataset, rows): only a number is a status
+    return status if isinstance(status, int) and not isinstance(status, bool) else 0

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import foamlab
-from foamlab import ik
+from foamlab.ik import evaluation as ik
 from foamlab.ik.datasets import Dataset, sample_activations
 
 DATA = Path(foamlab.hands.DATA_DIR)

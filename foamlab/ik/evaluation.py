@@ -30,8 +30,10 @@ from foamlab.sim.processes import spawned_map, worker_count
 from foamlab.sim.simulator import Simulator
 from foamlab.sim.warmstart import chain_order as _chain_order
 
-__all__ = ["resimulated_errors", "evaluate", "smoothness", "learning_curve", "fit_models", "compare", "dataset_hand", "policy_path",
-           "merge", "summary_table", "format_summary", "plot_learning_curves", "plot_hands_side_by_side", "METHODS", "PAPER_METHODS", "main"]
+__all__ = ["resimulated_errors", "evaluate", "query_latency", "smoothness", "open_model_store", "learning_curve",
+           "policy_path", "fit_models", "plot_learning_curves", "plot_hands_side_by_side", "write_results",
+           "compare", "dataset_hand", "merge", "summary_table", "format_summary", "METHODS", "PAPER_METHODS",
+           "main"]
 
 #: name -> (factory(simulator, seed, size), stochastic?). DDPG + HER's training size
 #: is its budget of environment steps; its rows also record the simulator calls it

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import foamlab
-from foamlab import ik
+from foamlab.ik import evaluation as ik
 from foamlab.ik import learners
 from foamlab.ik.datasets import generate
 
