@@ -10,9 +10,10 @@ import textwrap
 import numpy as np
 import pytest
 
-from foamlab.lab import teleop
 from foamlab._util import write_json
 from foamlab.lab.hardware import GloveCalibration, TendonCalibration
+from foamlab.lab.poses import PoseSet
+from foamlab.lab.session import Session
 from foamlab.model.keyframes import Keyframes
 
 
@@ -142,8 +143,8 @@ def test_write_json_replaces_a_good_file(tmp_path):
 
 # ------------------------------------------------------------------- sessions
 def _make_session(path, recorded=20):
-    poses = teleop.PoseSet.random(["a", "b"], 12, seed=0)
-    s = teleop.Session.create(path, poses, sensor_names=[f"s{i}" for i in range(22)], repetitions=3)
+    poses = PoseSet.random(["a", "b"], 12, seed=0)
+    s = Session.create(path, poses, sensor_names=[f"s{i}" for i in range(22)], repetitions=3)
     for p, r in s.todo()[:recorded]:
         s.record(p, r, np.arange(1, 23), np.linspace(0, 1, 22))
     s.close()
@@ -175,7 +176,7 @@ def test_a_damaged_session_is_named_explained_and_left_alone(tmp_path, kind, rea
         _other_sqlite(path)
     else:
         _make_session(path)
-        with teleop.Session(path) as good:                                   # the good file opens
+        with Session(path) as good:                                   # the good file opens
             assert good.n_recorded() == 20
         if kind == "corrupt pages":                  # the file's size intact, its middle garbled
             data = bytearray(path.read_bytes())
@@ -186,7 +187,7 @@ def test_a_damaged_session_is_named_explained_and_left_alone(tmp_path, kind, rea
             _damage(path, kind)
     before = path.read_bytes()
     with pytest.raises(ValueError) as info:
-        teleop.Session(path, readonly=readonly)
+        Session(path, readonly=readonly)
     msg = str(info.value)
     wrong, todo = SESSION_DAMAGE[kind]
     assert str(path) in msg and wrong in msg and todo in msg, msg
@@ -202,12 +203,12 @@ def test_a_damaged_session_is_named_explained_and_left_alone(tmp_path, kind, rea
 def test_a_missing_session_says_so_and_recording_a_new_one_still_creates_it(tmp_path, readonly):
     path = tmp_path / "new" / "session.sqlite"
     with pytest.raises(FileNotFoundError) as info:
-        teleop.Session(path, readonly=readonly)
+        Session(path, readonly=readonly)
     msg = str(info.value)
     assert str(path) in msg and "does not exist" in msg and "check the path" in msg
     assert "Session.create" in msg and not path.exists()
     _make_session(path, recorded=1)                  # creating one at a new path still works
-    with teleop.Session(path, readonly=readonly) as again:
+    with Session(path, readonly=readonly) as again:
         assert again.n_recorded() == 1
 
 
@@ -219,10 +220,10 @@ def test_a_session_with_a_damaged_meta_table_is_called_damaged(tmp_path):
     con.commit()
     con.close()
     with pytest.raises(ValueError, match="is a damaged foamlab session database .*repetitions"):
-        teleop.Session(path)
+        Session(path)
     con = sqlite3.connect(path)
     con.execute("UPDATE meta SET value = 'something-else' WHERE key = 'format'")
     con.commit()
     con.close()
     with pytest.raises(ValueError, match="is not a foamlab session database .*meta table does not say"):
-        teleop.Session(path)
+        Session(path)

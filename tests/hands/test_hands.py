@@ -158,7 +158,8 @@ def test_every_hand_works_everywhere(name, tmp_path):
     studio (07) for each shipped hand: its tendon count drives every widget."""
     from foamlab.ik import datasets, learners
     from foamlab.view import live, scene as viz
-    from foamlab.lab import teleop
+    from foamlab.lab.mapping import GloveMapping
+    from foamlab.lab.operator import synthetic_session
     from foamlab.design.studio import RoutingStudio
 
     hand = hands.get(name)
@@ -174,9 +175,9 @@ def test_every_hand_works_everywhere(name, tmp_path):
     assert ds.n_unconverged == 0 and ds.activations.shape == (12, n)
     for learner in (learners.NearestNeighbor(), learners.Ridge()):
         assert learner.fit(ds.fingertips, ds.activations).predict(ds.fingertips[:3]).shape == (3, n)
-    session = teleop.synthetic_session(tmp_path / "glove.sqlite", hand.tendon_names, repetitions=2)
+    session = synthetic_session(tmp_path / "glove.sqlite", hand.tendon_names, repetitions=2)
     d = session.arrays()
-    mapping = teleop.GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
+    mapping = GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
     assert mapping.predict(d["angles"][:2]).shape == (2, n)
     assert "SYNTHETIC" in session.metadata["source"]
     studio = RoutingStudio(hand)

@@ -9,6 +9,10 @@ import pytest
 
 import foamlab
 from foamlab.lab import teleop
+from foamlab.lab.mapping import GloveMapping, evaluate_mapping
+from foamlab.lab.operator import compare_pose_sets, synthetic_session
+from foamlab.lab.poses import PoseSet
+from foamlab.lab.session import Session, collect
 from foamlab.lab.hardware import (CyberGlove, CyberGloveEmulator, GloveCalibration, MaestroEmulator,
                               MaestroServos, TendonCalibration)
 from foamlab.model.keyframes import Keyframes
@@ -19,9 +23,9 @@ NAMES = (
 
 
 def test_pose_sets_have_the_papers_kinds_and_a_coverage_measure():
-    ps = teleop.PoseSet.paper_default(NAMES, n=120)
+    ps = PoseSet.paper_default(NAMES, n=120)
     assert len(ps) == 120 and {"opposition", "grasp", "random"} <= set(ps.kinds)
-    one = teleop.PoseSet.one_finger_at_a_time(NAMES)
+    one = PoseSet.one_finger_at_a_time(NAMES)
     assert all(np.count_nonzero(a) == 1 for a in one.activations)
     assert ps.coverage(high=0.6) < one.coverage(high=0.6)
     ps.add(np.full(10, 0.2), "my task pose")
@@ -31,24 +35,24 @@ def test_pose_sets_have_the_papers_kinds_and_a_coverage_measure():
     with pytest.raises(ValueError, match="activations"):
         ps.add(np.zeros(3), "short")
     with pytest.raises(ValueError, match="n must be a whole number >= 1"):
-        teleop.PoseSet.random(NAMES, 0)
+        PoseSet.random(NAMES, 0)
     with pytest.raises(ValueError, match="n must be a whole number >= 7"):   # its 7 fixed poses
-        teleop.PoseSet.paper_default(NAMES, n=3)
-    assert len(teleop.PoseSet.paper_default(NAMES, n=7)) == 7
+        PoseSet.paper_default(NAMES, n=3)
+    assert len(PoseSet.paper_default(NAMES, n=7)) == 7
     cli = subprocess.run([sys.executable, "-m", "foamlab.lab.teleop", "synthetic", "--out", "x.sqlite", "--poses", "3"],
                          capture_output=True, text=True)
     assert cli.returncode == 2 and "--poses: n must be a whole number >= 7" in cli.stderr
 
 
 def test_session_commits_each_recording_and_resumes(tmp_path):
-    poses = teleop.PoseSet.random(NAMES, 3, seed=0)
+    poses = PoseSet.random(NAMES, 3, seed=0)
     path = tmp_path / "s.sqlite"
-    s = teleop.Session.create(path, poses, sensor_names=[f"s{i}" for i in range(4)], repetitions=2)
+    s = Session.create(path, poses, sensor_names=[f"s{i}" for i in range(4)], repetitions=2)
     s.record(0, 0, [1, 2, 3, 4], [0.1, 0.2, 0.3, 0.4])
-    again = teleop.Session(path)                      # another connection sees it at once
+    again = Session(path)                      # another connection sees it at once
     assert again.n_recorded() == 1 and len(again.todo()) == 5
     with pytest.raises(ValueError, match="already exists"):
-        teleop.Session.create(path, poses, sensor_names=["a"])
+        Session.create(path, poses, sensor_names=["a"])
     with pytest.raises(ValueError, match="finite"):
         s.record(1, 0, [1, 2, np.nan, 4])
     d = again.arrays()
@@ -56,21 +60,22 @@ def test_session_commits_each_recording_and_resumes(tmp_path):
     assert list(again.dataframe().columns[:3]) == ["pose_id", "repetition", "angle_s0"]
     (tmp_path / "junk.sqlite").write_bytes(b"not a database at all" * 100)
     with pytest.raises(ValueError, match="not a foamlab session"):
-        teleop.Session(tmp_path / "junk.sqlite")
+        Session(tmp_path / "junk.sqlite")
 
 
 def test_a_killed_collection_loses_no_finished_recording_and_resumes(tmp_path):
     path = tmp_path / "killed.sqlite"
     script = textwrap.dedent(f"""
         import sys, time
-        from foamlab.lab import teleop
+        from foamlab.lab.poses import PoseSet
+        from foamlab.lab.session import Session, collect
         from foamlab.lab.hardware import CyberGlove, CyberGloveEmulator, GloveCalibration
-        poses = teleop.PoseSet.random({list(NAMES)!r}, 40, seed=1)
-        s = teleop.Session.create({str(path)!r}, poses, sensor_names=[str(i) for i in range(22)], repetitions=2)
+        poses = PoseSet.random({list(NAMES)!r}, 40, seed=1)
+        s = Session.create({str(path)!r}, poses, sensor_names=[str(i) for i in range(22)], repetitions=2)
         with CyberGloveEmulator() as emu, CyberGlove(emu.port, calibration=GloveCalibration.identity()) as g:
             def ready(p, r, label):
                 time.sleep(0.02)
-            teleop.collect(s, g, ready, samples=2,
+            collect(s, g, ready, samples=2,
                            on_record=lambda n, p, r: print(n, flush=True))
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
@@ -81,18 +86,18 @@ def test_a_killed_collection_loses_no_finished_recording_and_resumes(tmp_path):
             break
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    s = teleop.Session(path)
+    s = Session(path)
     before = s.n_recorded()
     assert before >= printed >= 10                       # everything reported done is there
     assert before < 80
     with CyberGloveEmulator() as emu, CyberGlove(emu.port, calibration=GloveCalibration.identity()) as g:
-        made = teleop.collect(s, g, lambda *a: None, samples=2)
+        made = collect(s, g, lambda *a: None, samples=2)
     assert made == 80 - before and s.n_recorded() == 80 and not s.todo()
 
 
 def test_collection_shows_poses_on_the_servos_and_releases_them(tmp_path):
-    poses = teleop.PoseSet.random(NAMES[:2], 2, high=0.5, seed=3)
-    s = teleop.Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
+    poses = PoseSet.random(NAMES[:2], 2, high=0.5, seed=3)
+    s = Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
                               repetitions=1)
     cal = TendonCalibration([6000, 6000], [7000, 7000])
     shown = []
@@ -101,24 +106,24 @@ def test_collection_shows_poses_on_the_servos_and_releases_them(tmp_path):
                                                      max_rate=50.0) as servos:
         def ready(p, r, label):
             shown.append(servos.sent[-1][1].tolist())
-        teleop.collect(s, g, ready, servos=servos, show=lambda a: None, samples=1)
+        collect(s, g, ready, servos=servos, show=lambda a: None, samples=1)
         assert shown[0] == cal.to_device(poses.activations[0]).tolist()
         assert servos.sent[-1][1].tolist() == [6000, 6000]   # released at the end
 
 
 def test_linear_kernel_ridge_mapping_and_the_pose_set_effect(tmp_path):
-    session = teleop.synthetic_session(tmp_path / "syn.sqlite", NAMES, repetitions=3, seed=0)
+    session = synthetic_session(tmp_path / "syn.sqlite", NAMES, repetitions=3, seed=0)
     assert session.metadata["synthetic"] is True and "SYNTHETIC" in session.metadata["source"]
     d = session.arrays()
-    figures = teleop.evaluate_mapping(d["angles"], d["activations"], d["pose_id"])
+    figures = evaluate_mapping(d["angles"], d["activations"], d["pose_id"])
     assert figures["train_rms"] < 0.1 and figures["heldout_rms"] >= figures["train_rms"]
-    m = teleop.GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
+    m = GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
     assert 0 <= m.predict(d["angles"]).min() and m.predict(d["angles"]).max() <= 1
     with pytest.raises(ValueError, match="expected 22"):
         m.predict(np.zeros((1, 5)))
-    test = teleop.PoseSet.random(NAMES, 60, high=0.6, seed=9)
-    cmp = teleop.compare_pose_sets(NAMES, {"one": teleop.PoseSet.one_finger_at_a_time(NAMES),
-                                           "paper": teleop.PoseSet.paper_default(NAMES)}, test)
+    test = PoseSet.random(NAMES, 60, high=0.6, seed=9)
+    cmp = compare_pose_sets(NAMES, {"one": PoseSet.one_finger_at_a_time(NAMES),
+                                           "paper": PoseSet.paper_default(NAMES)}, test)
     # one finger at a time fits its own poses well and generalises badly
     assert cmp["one"]["train_rms"] < cmp["paper"]["train_rms"]
     assert cmp["one"]["test_rms"] > 2 * cmp["paper"]["test_rms"]
@@ -127,7 +132,7 @@ def test_linear_kernel_ridge_mapping_and_the_pose_set_effect(tmp_path):
 def test_teleoperation_loop_rate_and_own_time():
     rng = np.random.default_rng(0)
     X, Y = rng.random((50, 22)), rng.random((50, 2))
-    mapping = teleop.GloveMapping().fit(X, Y)
+    mapping = GloveMapping().fit(X, Y)
     cal = TendonCalibration([6000, 6000], [7000, 7000])
     with CyberGloveEmulator() as emu, CyberGlove(emu.port, calibration=GloveCalibration.identity()) as g, \
             MaestroEmulator() as memu, MaestroServos(memu.port, channels=[0, 1], calibration=cal) as servos:
@@ -192,8 +197,8 @@ def test_keyframe_preview_on_the_virtual_hand(finger):
 
 # ------------------------------------------------------ bad input gets a clear answer
 def test_a_session_refuses_recordings_it_cannot_hold(tmp_path):
-    poses = teleop.PoseSet.random(NAMES, 3, seed=0)
-    s = teleop.Session.create(tmp_path / "s.sqlite", poses, sensor_names=["a", "b"], repetitions=2)
+    poses = PoseSet.random(NAMES, 3, seed=0)
+    s = Session.create(tmp_path / "s.sqlite", poses, sensor_names=["a", "b"], repetitions=2)
     s.record(0, 0, [1, 2], [0.1, 0.2])
     with pytest.raises(ValueError, match="pose 0 repetition 0 is already recorded in .*s.sqlite; todo"):
         s.record(0, 0, [1, 2])
@@ -209,16 +214,16 @@ def test_a_session_refuses_recordings_it_cannot_hold(tmp_path):
 
 
 def test_loops_refuse_a_rate_or_sample_count_they_cannot_run(tmp_path):
-    poses = teleop.PoseSet.random(NAMES[:2], 2, seed=0)
-    s = teleop.Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
+    poses = PoseSet.random(NAMES[:2], 2, seed=0)
+    s = Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
                               repetitions=1)
     rng = np.random.default_rng(0)
-    mapping = teleop.GloveMapping().fit(rng.random((30, 22)), rng.random((30, 2)))
+    mapping = GloveMapping().fit(rng.random((30, 22)), rng.random((30, 2)))
     cal = TendonCalibration([6000, 6000], [7000, 7000])
     with CyberGloveEmulator() as emu, CyberGlove(emu.port, calibration=GloveCalibration.identity()) as g, \
             MaestroEmulator() as memu, MaestroServos(memu.port, channels=[0, 1], calibration=cal) as servos:
         with pytest.raises(ValueError, match="samples must be a whole number >= 1"):
-            teleop.collect(s, g, lambda *a: None, servos=servos, samples=0)
+            collect(s, g, lambda *a: None, servos=servos, samples=0)
         assert s.n_recorded() == 0 and not servos.sent          # refused before the servos moved
         for bad in (0, -5, float("nan")):
             with pytest.raises(ValueError, match="rate_hz must be a positive number"):
