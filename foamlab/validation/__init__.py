@@ -2,7 +2,9 @@
 
 - :mod:`~foamlab.validation.compare`: the paper's protocol, measurements, simulation, Figs. 6-7
   (its names are this package's: ``foamlab.validation.Protocol``, ``...measure``, ...)
-- :mod:`~foamlab.validation.mocap`: C3D / Vicon CSV trials, markers, registration
+- :mod:`~foamlab.validation.mocap`: C3D / Vicon CSV trials in and out
+- :mod:`~foamlab.validation.markers`: the marker model and the paper's fingertip estimate
+- :mod:`~foamlab.validation.registration`: lab markers into the hand's frame (Kabsch, ICP)
 - :mod:`~foamlab.validation.identify`: fit the simulator's parameters to measurements
 - :mod:`~foamlab.validation.virtual_lab`: a SYNTHETIC capture of a simulated "physical" hand
 """

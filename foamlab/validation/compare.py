@@ -9,7 +9,7 @@ with the simulated ones: 0.626 cm mean error over all fingers and levels. Here:
   default, back down, with the timing of each hold), :class:`Schedule` which frames of a
   trial hold which station (read from the file, or from the protocol's timing);
 - :func:`measure` turns one trial into fingertips per station in the hand's frame:
-  registration on the rest frames (:func:`foamlab.validation.mocap.register`), the fingertip
+  registration on the rest frames (:func:`foamlab.validation.registration.register`), the fingertip
   construction on every frame, the median over each hold;
 - :func:`simulate` runs the protocol on the simulator (any parameters of
   :mod:`foamlab.validation.identify`'s family; the nominal model by default), warm-starting every
@@ -49,7 +49,9 @@ from foamlab.hands.catalogue import get
 from foamlab.sim.simulator import Simulator
 from foamlab.validation import mocap
 from foamlab.validation.identify import HandModel, Parameters
+from foamlab.validation.markers import MarkerModel
 from foamlab.validation.protocol import Measurement, Protocol, Schedule, Station, aligned
+from foamlab.validation.registration import register
 
 __all__ = ["Station", "Protocol", "Schedule", "Measurement", "Simulation", "Errors", "measure",
            "simulate", "compare", "aligned", "rest_pose", "run", "fig6", "fig7", "main", "PAPER_MEAN_ERROR",
@@ -68,13 +70,13 @@ def rest_pose(hand, material=None, **simulator_options) -> np.ndarray:
     return res.x
 
 
-def measure(trial, markers: mocap.MarkerModel, protocol: Protocol | None = None, *, rest=None,
+def measure(trial, markers: MarkerModel, protocol: Protocol | None = None, *, rest=None,
             **register_options) -> Measurement:
     """Fingertips per station of one trial (a path or a :class:`foamlab.validation.mocap.MocapTrial`).
 
     The markers' mean over the rest frames is registered to the hand (``rest``: its node
     positions then, default :func:`rest_pose`; ``register_options`` go to
-    :func:`foamlab.validation.mocap.register`), every frame is mapped into the hand's frame, each
+    :func:`foamlab.validation.registration.register`), every frame is mapped into the hand's frame, each
     fingertip is the paper's construction (one marker of four may be hidden), and each
     station's fingertip is the median over its hold.
     """
@@ -87,7 +89,7 @@ def measure(trial, markers: mocap.MarkerModel, protocol: Protocol | None = None,
         warnings.simplefilter("ignore", RuntimeWarning)           # all-NaN columns stay NaN
         warnings.simplefilter("always", mocap.MocapWarning)
         rest_lab = np.nanmean(P[schedule.rest_frames], axis=0)
-        reg = mocap.register(rest_lab, markers, rest=rest, **register_options)
+        reg = register(rest_lab, markers, rest=rest, **register_options)
         H = reg.apply(P)
         rest_points = np.nanmean(H[schedule.rest_frames], axis=0)
         # the clusters' own shape at rest (markers are never stuck on exactly where intended)
@@ -417,7 +419,7 @@ def run(trials, hand="four_finger", out=None, *, markers=None, protocol=None, ca
     ``errors``, ``measurements``, ``simulation`` objects under those keys)."""
 
     hand = get(hand)
-    markers = mocap.MarkerModel.for_hand(hand) if markers is None else markers
+    markers = MarkerModel.for_hand(hand) if markers is None else markers
     protocol = Protocol.paper(hand) if protocol is None else protocol
     rest = rest_pose(hand)
     measurements = [measure(t, markers, protocol, rest=rest) for t in trials]
@@ -477,7 +479,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         hand = get(args.hand)
-        markers = mocap.MarkerModel.load(args.markers, hand) if args.markers else None
+        markers = MarkerModel.load(args.markers, hand) if args.markers else None
         protocol = Protocol.paper(hand, rest_s=args.rest_s, hold_s=args.hold_s, move_s=args.move_s)
         result = run(args.trials, hand, args.out, markers=markers, protocol=protocol,
                      calibrate=not args.no_calibrate, fig7_tendon=args.fig7_tendon, tips=args.tips)

@@ -25,7 +25,7 @@ with H the Hessian, factored once per station (the simulator's own factor), and
 dg/dtheta from the simulator's gradient at fixed x (exactly for E and rho, on which g
 depends linearly; by central differences for nu and the via offsets; in closed form for
 slack and hysteresis, through the tendon's length limit). The fingertips are the marker
-construction (:meth:`foamlab.validation.mocap.MarkerModel.fingertips`) on the simulated mesh, the
+construction (:meth:`foamlab.validation.markers.MarkerModel.fingertips`) on the simulated mesh, the
 same as on the measured markers.
 
 :func:`fit` reports the error before and after, the parameters' standard errors from
@@ -51,7 +51,7 @@ from foamlab.hands.catalogue import get
 from foamlab.model.hand import Hand
 from foamlab.model.material import Material
 from foamlab.sim.simulator import Simulator, SolverError
-from foamlab.validation.mocap import MarkerModel, attach_points, place_points, plane_normals
+from foamlab.validation.markers import MarkerModel, attach_points, place_points, plane_normals
 from foamlab.validation.protocol import Protocol, aligned
 
 __all__ = ["Parameters", "HandModel", "FitResult", "fit", "play", "via_fields", "GROUPS", "SCALES",
@@ -337,7 +337,7 @@ class HandModel:
     ----------
     hand : Hand (or a name / file, see :func:`foamlab.hands.get`)
     protocol : a :class:`foamlab.validation.Protocol` (its stations and commands)
-    markers : the :class:`foamlab.validation.mocap.MarkerModel` whose construction gives the fingertips
+    markers : the :class:`foamlab.validation.markers.MarkerModel` whose construction gives the fingertips
         (default :meth:`MarkerModel.for_hand`); with ``tips="nodes"`` the hand's own
         fingertip node sets are used instead
     only : solve only the stations of these tendons (names): a smaller, faster model (the
@@ -461,7 +461,7 @@ class HandModel:
     def tips_of(self, x, via, variants: bool = False) -> np.ndarray:
         """Fingertips (..., n_fingers, 3) of node positions x (..., n_nodes, 3); with
         ``variants`` (..., n_fingers, V, 3), see
-        :meth:`foamlab.validation.mocap.MarkerModel.fingertip_variants` (V = 1 for node fingertips)."""
+        :meth:`foamlab.validation.markers.MarkerModel.fingertip_variants` (V = 1 for node fingertips)."""
         if self.tips == "nodes":
             hand = self.hand_for(via)
             tips = np.stack([np.asarray(x)[..., idx, :].mean(axis=-2) for idx in hand.fingertips.values()],

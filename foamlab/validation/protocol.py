@@ -15,6 +15,7 @@ import numpy as np
 from foamlab.hands.catalogue import get
 from foamlab.model.hand import Hand
 from foamlab.validation import mocap
+from foamlab.validation.registration import Registration
 
 __all__ = ["Station", "Protocol", "Schedule", "Measurement", "aligned"]
 
@@ -206,8 +207,8 @@ class Measurement:
     frame_tips : (n_frames, n_fingers, 3) the fingertip at every frame (m)
     visible : (n_stations, n_fingers) frames of each hold the station's fingertip is from
     pattern : (n_stations, n_fingers) which markers those frames saw: 0 all, j + 1 all but the
-        cluster's j-th (see :meth:`foamlab.validation.mocap.MarkerModel.fingertip_variants`), -1 none
-    registration : the :class:`foamlab.validation.mocap.Registration` (lab -> hand)
+        cluster's j-th (see :meth:`foamlab.validation.markers.MarkerModel.fingertip_variants`), -1 none
+    registration : the :class:`foamlab.validation.registration.Registration` (lab -> hand)
     rest_points : (n_markers, 3) the markers at rest in the hand's frame (m), the marker
         model's order
     schedule : the :class:`Schedule`
@@ -219,7 +220,7 @@ class Measurement:
     station_tips: np.ndarray
     frame_tips: np.ndarray
     visible: np.ndarray
-    registration: mocap.Registration
+    registration: Registration
     rest_points: np.ndarray
     schedule: Schedule
     pattern: np.ndarray = None

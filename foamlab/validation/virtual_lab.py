@@ -53,7 +53,7 @@ from foamlab.hands.catalogue import get
 from foamlab.validation import mocap
 from foamlab.validation.compare import Protocol
 from foamlab.validation.identify import HandModel, Parameters, VIA_LIMIT, via_fields
-from foamlab.validation.mocap import attach_points, place_points
+from foamlab.validation.markers import MarkerModel, attach_points, place_points
 
 __all__ = ["Perturbations", "VirtualLab", "SYNTHETIC", "SESSION_FORMAT", "load_truth", "main"]
 
@@ -121,7 +121,7 @@ class VirtualLab:
     seed : draws the undetermined perturbations, the marker placement and the lab frame
         (each trial draws its own noise, jitter and occlusions from (seed, trial))
     material : the model's material (default Table I); the physical foam is it, perturbed
-    markers : the intended marker set (default :meth:`foamlab.validation.mocap.MarkerModel.for_hand`)
+    markers : the intended marker set (default :meth:`foamlab.validation.markers.MarkerModel.for_hand`)
     protocol : the protocol it runs (default :meth:`foamlab.validation.Protocol.paper`)
     rate : capture rate (frames per second)
     subject : the Vicon subject name prefixed to every marker label
@@ -135,7 +135,7 @@ class VirtualLab:
         self.seed = int(seed)
         self.rate = float(rate)
         self.protocol = Protocol.paper(self.hand) if protocol is None else protocol
-        self.markers = mocap.MarkerModel.for_hand(self.hand) if markers is None else markers
+        self.markers = MarkerModel.for_hand(self.hand) if markers is None else markers
         self.subject = subject or str(self.hand.metadata.get("name", "hand"))
         rng = np.random.default_rng(self.seed)
         pert, n_t = self.perturbations, self.hand.n_tendons
@@ -159,14 +159,14 @@ class VirtualLab:
         self.lab_R = Rotation.from_euler("zyx", [rng.uniform(0, 360), tilt[0], tilt[1]], degrees=True).as_matrix()
         self.lab_t = np.array([rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0), 0.75])
 
-    def _place_markers(self, rng) -> mocap.MarkerModel:
+    def _place_markers(self, rng) -> MarkerModel:
         pos = self.markers.positions.copy()
         on = self.markers.on_surface
         hand_nodes = self.physical_hand_nodes()
         jitter = rng.normal(0.0, self.perturbations.placement, pos.shape)
         face, bary, _ = attach_points(hand_nodes, self.hand.faces, pos[on] + jitter[on])
         pos[on] = place_points(hand_nodes, self.hand.faces[face], bary, np.full(int(on.sum()), self.markers.height))
-        return mocap.MarkerModel(self.hand, self.markers.names, self.markers.kinds, self.markers.fingers, pos,
+        return MarkerModel(self.hand, self.markers.names, self.markers.kinds, self.markers.fingers, pos,
                                  height=self.markers.height, metadata={"placed_by": "foamlab.validation.virtual_lab",
                                                                        "source": SYNTHETIC})
 

@@ -9,7 +9,9 @@ from scipy.spatial.transform import Rotation
 
 import foamlab
 from foamlab.validation import mocap
-from foamlab.validation.mocap import MarkerModel, MocapTrial, MocapWarning, fingertip, kabsch, register
+from foamlab.validation.markers import DEFAULT_MARKER_HEIGHT, MarkerModel, fingertip
+from foamlab.validation.mocap import MocapTrial, MocapWarning
+from foamlab.validation.registration import kabsch, register
 
 c3d = pytest.importorskip("c3d")
 pytestmark = pytest.mark.filterwarnings("ignore:No analog data found:UserWarning")   # the c3d package's
@@ -282,7 +284,7 @@ def test_registration_with_1_mm_noise_is_as_good_as_a_least_squares_rigid_fit(ha
 
 
 def test_icp_to_the_surface_beats_a_rigid_fit_when_markers_are_stuck_on_off_target(hand, markers):
-    from foamlab.validation.mocap import attach_points, place_points
+    from foamlab.validation.markers import attach_points, place_points
     rng = np.random.default_rng(6)
     M = markers.positions_at(hand.nodes)
     on = markers.on_surface
@@ -336,7 +338,7 @@ def test_marker_model_follows_the_foam_and_saves(tmp_path, hand, markers):
     (tmp_path / "node.json").write_text('{"format": "foamlab-markers", "version": 1, "markers": '
                                         '[{"name": "n0", "kind": "foam", "node": 5}]}')
     m = MarkerModel.load(tmp_path / "node.json", hand)
-    assert np.isclose(np.linalg.norm(m.positions[0] - hand.nodes[5]), mocap.DEFAULT_MARKER_HEIGHT)
+    assert np.isclose(np.linalg.norm(m.positions[0] - hand.nodes[5]), DEFAULT_MARKER_HEIGHT)
     with pytest.raises(ValueError, match="fingertips"):
         MarkerModel(hand, ["a"], ["tip"], ["thumb"], [[0, 0, 0.1]])
 

@@ -9,6 +9,7 @@ import pytest
 import foamlab
 from conftest import make_finger
 from foamlab.validation import identify, mocap, virtual_lab
+from foamlab.validation.markers import MarkerModel
 from foamlab import validation
 from foamlab.validation.identify import HandModel, Parameters
 from foamlab.validation import Protocol, Schedule, Station
@@ -34,7 +35,7 @@ def session(finger, tmp_path_factory):
 @pytest.fixture(scope="module")
 def measured(finger, session):
     lab, folder, paths = session
-    markers = mocap.MarkerModel.for_hand(finger)
+    markers = MarkerModel.for_hand(finger)
     rest = validation.rest_pose(finger)
     ms = [validation.measure(p, markers, lab.protocol, rest=rest) for p in paths]
     cal = markers.calibrated(np.nanmean([m.rest_points for m in ms[:3]], axis=0), rest=rest)
