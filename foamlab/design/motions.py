@@ -35,6 +35,7 @@ import numpy as np
 from foamlab._util import positive, replacing, status_html, widget_action
 from foamlab.design.posing import PokeResult
 from foamlab.model.hand import Hand
+from foamlab.model.activations import check_activations
 from foamlab.model.keyframes import Keyframes
 
 __all__ = ["Recorder", "thin", "frames", "play", "save_html"]
@@ -107,8 +108,9 @@ class Recorder:
     Example
     -------
     >>> import foamlab
+    >>> from foamlab.view.live import TendonPanel
     >>> hand = foamlab.hands.four_finger()
-    >>> panel = foamlab.view.live.TendonPanel(foamlab.Simulator(hand))
+    >>> panel = TendonPanel(foamlab.Simulator(hand))
     >>> ticks = iter([0.0, 0.5, 1.0])
     >>> rec = Recorder(panel, clock=lambda: next(ticks))
     >>> rec.snapshot(panel)
@@ -269,17 +271,8 @@ class Recorder:
             for k, v in activations.items():
                 a[names.index(k)] = float(v)
         else:
-            try:
-                a = np.asarray(activations, dtype=float).ravel()
-            except (TypeError, ValueError):
-                raise ValueError(f"activations must be {len(names)} numbers in [0, 1], a dict {{tendon: value}} "
-                                 f"or a solve result, got {type(activations).__name__}") from None
-        if a.size != len(names):
-            raise ValueError(f"a pose has one activation per tendon ({len(names)}: {', '.join(names)}), "
-                             f"got {a.size}")
-        if not np.all(np.isfinite(a)) or a.min() < 0 or a.max() > 1:
-            raise ValueError(f"activations must be finite and lie in [0, 1], got {np.round(a, 3).tolist()}")
-        return a
+            a = activations
+        return check_activations(a, len(names), names)
 
 
 def _check_motion(keyframes, sim):

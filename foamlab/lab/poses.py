@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from foamlab._util import whole
+from foamlab.model.activations import check_activations
 
 __all__ = ["PoseSet"]
 
@@ -34,14 +35,12 @@ class PoseSet:
     tendon_names: tuple = ()
 
     def __post_init__(self):
-        self.activations = np.atleast_2d(np.asarray(self.activations, float))
-        if self.activations.size and (not np.all(np.isfinite(self.activations))
-                                      or self.activations.min() < 0 or self.activations.max() > 1):
-            raise ValueError("pose activations must be finite and within [0, 1]")
+        self.tendon_names = tuple(self.tendon_names)
+        self.activations = check_activations(np.atleast_2d(self.activations), len(self.tendon_names) or None,
+                                             self.tendon_names or None, "pose activations", ndim=2)
         if not (len(self.labels) == len(self.kinds) == len(self.activations)):
             raise ValueError("one label and one kind per pose")
         self.labels, self.kinds = list(self.labels), list(self.kinds)
-        self.tendon_names = tuple(self.tendon_names)
 
     def __len__(self):
         return len(self.activations)

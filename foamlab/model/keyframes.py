@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from foamlab._util import positive, read_json, write_json
+from foamlab.model.activations import check_activations
 
 __all__ = ["Keyframes"]
 
@@ -41,20 +42,17 @@ class Keyframes:
 
     def __post_init__(self):
         self.times = np.asarray(self.times, float).ravel()
-        self.activations = np.atleast_2d(np.asarray(self.activations, float))
+        names = tuple(self.tendon_names)
+        self.activations = check_activations(np.atleast_2d(self.activations), len(names) or None, names or None,
+                                             "keyframe activations", ndim=2)
         if len(self.times) != len(self.activations) or len(self.times) < 1:
             raise ValueError(f"one activation vector per keyframe time, got {len(self.times)} times and "
                              f"{len(self.activations)} vectors")
-        if not (np.all(np.isfinite(self.times)) and np.all(np.isfinite(self.activations))):
-            raise ValueError("keyframe times and activations must be finite numbers")
+        if not np.all(np.isfinite(self.times)):
+            raise ValueError("keyframe times must be finite numbers")
         if np.any(np.diff(self.times) <= 0):
             raise ValueError(f"keyframe times must increase strictly, got {self.times.tolist()}")
-        if self.activations.min() < 0 or self.activations.max() > 1:
-            raise ValueError("keyframe activations must lie in [0, 1]")
-        self.tendon_names = tuple(self.tendon_names) or tuple(
-            f"tendon{i}" for i in range(self.activations.shape[1]))
-        if len(self.tendon_names) != self.activations.shape[1]:
-            raise ValueError(f"{len(self.tendon_names)} tendon names for {self.activations.shape[1]} columns")
+        self.tendon_names = names or tuple(f"tendon{i}" for i in range(self.activations.shape[1]))
 
     @property
     def duration(self) -> float:

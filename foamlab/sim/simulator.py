@@ -18,6 +18,7 @@ import qdldl
 import scipy.sparse as sp
 
 from foamlab._util import whole
+from foamlab.model.activations import check_activations
 from foamlab.model.hand import Hand, tension_limits
 from foamlab.model.material import Material
 from foamlab.sim import fem
@@ -1090,26 +1091,7 @@ class Simulator:
         names = self.hand.tendon_names
         if isinstance(activations, dict):
             activations = self._activations_from_dict(activations)
-        try:
-            a = np.asarray(activations, dtype=float)
-        except (TypeError, ValueError):
-            raise ValueError(f"activations must be {len(names)} numbers in [0, 1] (one per tendon: "
-                             f"{', '.join(names)}) or a dict {{tendon name: activation}}, got "
-                             f"{type(activations).__name__} {activations!r:.80}") from None
-        n = self.hand.n_tendons
-        if a.ndim != 1 or a.shape[0] != n:
-            raise ValueError(f"activations must have length {n} (one per tendon: "
-                             f"{', '.join(names)}), got shape {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"activations contain NaN or infinity at tendon(s) "
-                             f"{[names[i] for i in np.nonzero(~np.isfinite(a))[0]]}")
-        out = (a < 0) | (a > 1)
-        if out.any():
-            i = int(np.nonzero(out)[0][0])
-            raise ValueError(f"activations must lie in [0, 1] (0 = rest length, 1 = the tendon's "
-                             f"maximum contraction, {self.max_contraction[i]:g} of it); tendon "
-                             f"{names[i]!r} has {a[i]}")
-        return np.ascontiguousarray(a)
+        return np.ascontiguousarray(check_activations(activations, self.hand.n_tendons, names))
 
     def _activations_from_dict(self, activations: dict) -> np.ndarray:
         """{tendon name: activation}; tendons not named stay slack (0)."""

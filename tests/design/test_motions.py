@@ -129,10 +129,12 @@ def test_bad_input(four_finger, four_finger_sim, tmp_path, panel):
     rec.record(np.zeros(10), t=1.0)
     with pytest.raises(ValueError, match="time order"):
         rec.record(np.zeros(10), t=0.5)
-    with pytest.raises(ValueError, match="one activation per tendon"):
+    with pytest.raises(ValueError, match=r"activations must be 10 numbers in \[0, 1\].*: got 3 numbers$"):
         rec.record(np.zeros(3), t=2.0)
-    with pytest.raises(ValueError, match=r"lie in \[0, 1\]"):
+    with pytest.raises(ValueError, match=r"activations must be 10 numbers in \[0, 1\].*: tendon 'finger1_flexor' has 1.5$"):
         rec.record(np.full(10, 1.5), t=2.0)
+    with pytest.raises(TypeError, match=r"activations must be 10 numbers in \[0, 1\].*: got str"):
+        rec.record("half", t=2.0)
     with pytest.raises(ValueError, match="unknown tendon"):
         rec.record({"thumb": 0.2}, t=2.0)
     rest = four_finger_sim.solve(np.zeros(10))

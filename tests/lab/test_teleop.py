@@ -30,8 +30,11 @@ def test_pose_sets_have_the_papers_kinds_and_a_coverage_measure():
     assert ps.coverage(high=0.6) < one.coverage(high=0.6)
     ps.add(np.full(10, 0.2), "my task pose")
     assert ps.kinds[-1] == "task" and len(ps) == 121
-    with pytest.raises(ValueError, match="within"):
+    with pytest.raises(ValueError, match=r"pose activations must be 10 numbers in \[0, 1\] \(per row\), one per "
+                                         r"tendon \(finger1_flexor, .*: row 0, tendon 'finger1_flexor' has 2$"):
         ps.add(np.full(10, 2.0), "bad")
+    with pytest.raises(TypeError, match="pose activations must be 2 numbers"):
+        PoseSet([["open", "shut"]], ["words"], ["task"], NAMES[:2])
     with pytest.raises(ValueError, match="activations"):
         ps.add(np.zeros(3), "short")
     with pytest.raises(ValueError, match="n must be a whole number >= 1"):
@@ -179,6 +182,9 @@ def test_keyframes_interpolate_save_and_play(tmp_path):
     for bad in (([0, 0], [[0, 0], [1, 1]]), ([0, 1], [[0, 0], [2, 1]]), ([0, 1], [[0, 0]])):
         with pytest.raises(ValueError):
             Keyframes(*bad)
+    with pytest.raises(ValueError, match=r"keyframe activations must be 2 numbers in \[0, 1\] \(per row\).*: "
+                                         r"row 1, tendon 'b' has -0.5$"):
+        Keyframes([0, 1], [[0, 0], [0.5, -0.5]], ("a", "b"))
     cal = TendonCalibration([6000, 6000], [7000, 7000])
     with MaestroEmulator() as memu, MaestroServos(memu.port, channels=[0, 1], calibration=cal,
                                                   max_rate=20.0) as servos:

@@ -396,15 +396,22 @@ def test_unconverged_is_never_silent(four_finger_sim):
 
 
 @pytest.mark.parametrize("a, word", [
-    (np.full(9, 0.1), "length 10"),
-    (np.r_[np.full(9, 0.1), np.nan], "NaN"),
-    (np.r_[np.full(9, 0.1), 1.2], r"\[0, 1\]"),
-    (np.r_[np.full(9, 0.1), -0.1], r"\[0, 1\]"),
-    (np.zeros((2, 10)), "length 10"),
+    (np.full(9, 0.1), "got 9 numbers$"),
+    (np.r_[np.full(9, 0.1), np.nan], "got NaN or infinity"),
+    (np.r_[np.full(9, 0.1), 1.2], "has 1.2$"),
+    (np.r_[np.full(9, 0.1), -0.1], "has -0.1$"),
+    (np.zeros((2, 10)), r"got an array of shape \(2, 10\)$"),
 ])
 def test_bad_activations(four_finger_sim, a, word):
-    with pytest.raises(ValueError, match=word):
+    names = four_finger_sim.hand.tendon_names
+    rule = rf"^activations must be 10 numbers in \[0, 1\], one per tendon \({', '.join(names)}\); .*"
+    with pytest.raises(ValueError, match=rule + word):
         four_finger_sim.solve(a)
+
+
+def test_activations_that_are_not_numbers_are_a_type_error(four_finger_sim):
+    with pytest.raises(TypeError, match=r"activations must be 10 numbers in \[0, 1\].*: got str 'half'"):
+        four_finger_sim.solve("half")
 
 
 def test_bad_forces_and_starts(four_finger_sim):
