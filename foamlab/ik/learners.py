@@ -2,7 +2,8 @@
 
 All follow scikit-learn's estimator API: parameters in the constructor,
 ``fit(fingertips, activations)`` and ``predict(target_fingertips) -> activations``
-(clipped to the allowed range). Fingertips are flattened, (n_samples, 3 n_fingers),
+(clipped to the allowed range), and ``predict`` before ``fit`` raises scikit-learn's
+:class:`~sklearn.exceptions.NotFittedError`. Fingertips are flattened, (n_samples, 3 n_fingers),
 in metres.
 
 - :class:`NearestNeighbor`, :class:`Ridge`, :class:`MLP`: the paper's learned methods;
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.exceptions import NotFittedError
 
 from foamlab._util import whole
 from foamlab.ik.rl import (FoamHandGoalEnv, layer_sizes, load_training, policy_on, read_policy, save_policy,
@@ -54,8 +56,8 @@ class _Learner(RegressorMixin, BaseEstimator):
         return np.clip(Y, self.low, self.high)
 
     def _check_fitted(self, X):
-        if not hasattr(self, "n_features_in_"):
-            raise ValueError(f"{type(self).__name__} is not fitted yet: call fit(fingertips, activations)")
+        if not hasattr(self, "n_features_in_"):   # scikit-learn's error (a ValueError and an AttributeError)
+            raise NotFittedError(f"{type(self).__name__} is not fitted yet: call fit(fingertips, activations)")
         X = _check_xy(X)
         if X.shape[1] != self.n_features_in_:
             raise ValueError(f"expected {self.n_features_in_} fingertip coordinates per row, got {X.shape[1]}")
@@ -120,7 +122,8 @@ class Ridge(_Learner):
     def predict(self, target_fingertips):
         # scikit-learn drops the axis of a single output (a one-tendon hand keeps it);
         # models stored before n_outputs_ existed read it from their coefficients
-        pred = self.model_.predict(self._check_fitted(target_fingertips))
+        X = self._check_fitted(target_fingertips)
+        pred = self.model_.predict(X)
         n_out = getattr(self, "n_outputs_", None) or np.atleast_2d(self.model_[-1].coef_).shape[0]
         return self._clip(np.asarray(pred).reshape(-1, n_out))
 
@@ -707,7 +710,7 @@ class DDPGHER(_Learner):
         True
         """
         if not hasattr(self, "model_"):
-            raise ValueError("DDPGHER is not fitted yet: call fit(fingertips, activations)")
+            raise NotFittedError("DDPGHER is not fitted yet: call fit(fingertips, activations)")
         params = {k: v for k, v in self.get_params().items() if k not in ("simulator", "save_dir")}
         params["checkpoints"] = [int(c) for c in params["checkpoints"]]
         params["net_arch"] = layer_sizes(params["net_arch"])

@@ -36,6 +36,20 @@ def test_learners_share_the_estimator_api(finger_data, make):
         model.predict(np.hstack([test.fingertips, test.fingertips]))   # two fingertips, not one
 
 
+@pytest.mark.parametrize("make", [learners.NearestNeighbor, learners.Ridge, learners.MLP, learners.LocalLinear,
+                                  lambda: learners.SimulationRefined(foamlab.Simulator(make_finger())),
+                                  lambda: learners.DDPGHER(foamlab.Simulator(make_finger()))])
+def test_predicting_before_fit_is_scikit_learns_not_fitted_error(make):
+    from sklearn.exceptions import NotFittedError
+    from sklearn.utils.validation import check_is_fitted
+
+    learner = make()
+    with pytest.raises(NotFittedError, match=f"{type(learner).__name__} is not fitted yet: call fit"):
+        learner.predict(np.zeros((1, 3)))
+    with pytest.raises(NotFittedError):            # and scikit-learn's own check agrees
+        check_is_fitted(learner)
+
+
 def test_unfitted_and_bad_input_errors():
     with pytest.raises(ValueError, match="not fitted"):
         learners.NearestNeighbor().predict(np.zeros((1, 3)))
