@@ -8,22 +8,38 @@
 from __future__ import annotations
 
 import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin
+from sklearn.exceptions import NotFittedError
 
 __all__ = ["GloveMapping", "evaluate_mapping"]
 
 
-class GloveMapping:
+def _numbers(values, what):
+    try:
+        return np.asarray(values, float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what} must be numbers, got {type(values).__name__} {values!r:.80}") from None
+
+
+class GloveMapping(RegressorMixin, BaseEstimator):
     """Glove joint angles -> normalised tendon activations: kernel ridge regression
     with a linear kernel (paper Sec. IV), alpha chosen by cross-validation that holds
     out whole poses (``groups``), predictions clipped to [0, 1].
 
+    A scikit-learn estimator: ``get_params``/``set_params``, ``sklearn.base.clone``,
+    ``score`` (R^2) and scikit-learn's model selection work on it, and ``predict``
+    before ``fit`` raises :class:`~sklearn.exceptions.NotFittedError`.
+
     Example
     -------
     >>> import numpy as np
+    >>> from sklearn.base import clone
     >>> X = np.random.default_rng(0).random((40, 5)); Y = np.clip(X[:, :2] * 0.8, 0, 1)
     >>> m = GloveMapping().fit(X, Y)
     >>> float(np.sqrt(np.mean((m.predict(X) - Y) ** 2))) < 0.01
     True
+    >>> clone(m.set_params(cv=3)).get_params()["cv"]
+    3
     """
 
     def __init__(self, alphas=tuple(np.logspace(-6, 2, 17)), cv=5, low=0.0, high=1.0):
@@ -33,7 +49,7 @@ class GloveMapping:
         from sklearn.kernel_ridge import KernelRidge
         from threadpoolctl import threadpool_limits
 
-        X, Y = np.asarray(angles, float), np.asarray(activations, float)
+        X, Y = _numbers(angles, "glove angles"), _numbers(activations, "activations")
         if X.ndim != 2 or Y.ndim != 2 or len(X) != len(Y) or len(X) < 3:
             raise ValueError(f"need (n, n_sensors) angles and (n, n_tendons) activations with n >= 3, "
                              f"got {X.shape} and {Y.shape}")
@@ -48,9 +64,10 @@ class GloveMapping:
         return self
 
     def predict(self, angles) -> np.ndarray:
-        X = np.atleast_2d(np.asarray(angles, float))
-        if not hasattr(self, "model_"):
-            raise ValueError("fit the mapping first")
+        if not hasattr(self, "model_"):   # scikit-learn's error (a ValueError and an AttributeError)
+            raise NotFittedError("this GloveMapping is not fitted yet: fit the mapping first, "
+                                 "fit(angles, activations, groups)")
+        X = np.atleast_2d(_numbers(angles, "glove angles"))
         if X.shape[1] != self.n_features_in_:
             raise ValueError(f"expected {self.n_features_in_} glove angles, got {X.shape[1]}")
         return np.clip(self.model_.predict(X - self.mean_) + self.offset_, self.low, self.high)

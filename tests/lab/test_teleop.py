@@ -79,7 +79,7 @@ def test_a_killed_collection_loses_no_finished_recording_and_resumes(tmp_path):
             def ready(p, r, label):
                 time.sleep(0.02)
             collect(s, g, ready, samples=2,
-                           on_record=lambda n, p, r: print(n, flush=True))
+                    on_record=lambda n, p, r: print(n, flush=True))
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     printed = 0
@@ -101,7 +101,7 @@ def test_a_killed_collection_loses_no_finished_recording_and_resumes(tmp_path):
 def test_collection_shows_poses_on_the_servos_and_releases_them(tmp_path):
     poses = PoseSet.random(NAMES[:2], 2, high=0.5, seed=3)
     s = Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
-                              repetitions=1)
+                       repetitions=1)
     cal = TendonCalibration([6000, 6000], [7000, 7000])
     shown = []
     with CyberGloveEmulator() as emu, CyberGlove(emu.port, calibration=GloveCalibration.identity()) as g, \
@@ -126,10 +126,34 @@ def test_linear_kernel_ridge_mapping_and_the_pose_set_effect(tmp_path):
         m.predict(np.zeros((1, 5)))
     test = PoseSet.random(NAMES, 60, high=0.6, seed=9)
     cmp = compare_pose_sets(NAMES, {"one": PoseSet.one_finger_at_a_time(NAMES),
-                                           "paper": PoseSet.paper_default(NAMES)}, test)
+                                    "paper": PoseSet.paper_default(NAMES)}, test)
     # one finger at a time fits its own poses well and generalises badly
     assert cmp["one"]["train_rms"] < cmp["paper"]["train_rms"]
     assert cmp["one"]["test_rms"] > 2 * cmp["paper"]["test_rms"]
+
+
+def test_the_glove_mapping_is_a_scikit_learn_estimator():
+    from sklearn.base import clone
+    from sklearn.exceptions import NotFittedError
+    from sklearn.model_selection import GroupKFold, cross_val_score
+
+    rng = np.random.default_rng(0)
+    X = rng.random((60, 6))
+    Y = np.clip(X[:, :2] @ [[0.5, 0.1], [0.2, 0.6]], 0, 1)
+    groups = np.repeat(np.arange(20), 3)
+    m = GloveMapping(cv=4, high=0.9)
+    assert m.get_params() == {"alphas": m.alphas, "cv": 4, "low": 0.0, "high": 0.9}
+    assert m.set_params(cv=3) is m and m.cv == 3
+    m.fit(X, Y, groups)
+    twin = clone(m)                                     # same parameters, nothing learned
+    assert twin.get_params() == m.get_params() and twin is not m
+    with pytest.raises(NotFittedError, match="not fitted"):
+        twin.predict(X)
+    np.testing.assert_allclose(twin.fit(X, Y, groups).predict(X), m.predict(X))
+    scores = cross_val_score(GloveMapping(), X, Y, groups=groups, cv=GroupKFold(4))   # clones and scores
+    assert scores.shape == (4,) and scores.min() > 0.9
+    with pytest.raises(TypeError, match="glove angles must be numbers"):
+        m.predict([["bent", "straight"]])
 
 
 def test_teleoperation_loop_rate_and_own_time():
@@ -222,7 +246,7 @@ def test_a_session_refuses_recordings_it_cannot_hold(tmp_path):
 def test_loops_refuse_a_rate_or_sample_count_they_cannot_run(tmp_path):
     poses = PoseSet.random(NAMES[:2], 2, seed=0)
     s = Session.create(tmp_path / "s.sqlite", poses, sensor_names=[str(i) for i in range(22)],
-                              repetitions=1)
+                       repetitions=1)
     rng = np.random.default_rng(0)
     mapping = GloveMapping().fit(rng.random((30, 22)), rng.random((30, 2)))
     cal = TendonCalibration([6000, 6000], [7000, 7000])
