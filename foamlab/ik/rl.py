@@ -9,7 +9,22 @@ from a patchwork of the equilibria this environment has already solved
 the previous pose alone and 20 ms once 2,000 equilibria were kept. Every solve is to the full
 tolerance: the warm start changes the time, not the answer.
 The reward is minus the mean fingertip distance in centimetres, vectorised so that
-hindsight experience replay can relabel goals (``compute_reward``).
+hindsight experience replay can relabel goals (``compute_reward``); each step's
+``info["is_success"]`` says whether that distance is within ``success_cm``.
+
+Importing this module registers the environment with Gymnasium as :data:`ENV_ID`, so
+``gymnasium.make("foamlab/FoamHandGoal-v0", simulator=sim)`` makes one (wrapped in
+Gymnasium's usual checks; ``.unwrapped`` is the :class:`FoamHandGoalEnv`).
+
+Example
+-------
+>>> import gymnasium, foamlab
+>>> env = gymnasium.make(ENV_ID, simulator=foamlab.Simulator(foamlab.hands.four_finger()), seed=0)
+>>> obs, _ = env.reset(seed=0)
+>>> _ = env.unwrapped.set_goal(env.unwrapped.sim.hand.rest_fingertips())   # the goal is the rest pose
+>>> obs, reward, terminated, truncated, info = env.step(np.zeros(10))   # so staying put succeeds
+>>> info["is_success"], -reward < 0.01                 # within 0.1 mm (gravity sags the rest pose)
+(True, True)
 """
 from __future__ import annotations
 
@@ -25,7 +40,10 @@ from gymnasium import spaces
 from foamlab.sim.warmstart import Reservoir, solve_warm, tendon_groups
 
 __all__ = ["FoamHandGoalEnv", "save_training", "load_training", "save_policy", "read_policy", "policy_on",
-           "GOAL_UNITS", "ACTIONS"]
+           "GOAL_UNITS", "ACTIONS", "ENV_ID"]
+
+#: the environment's Gymnasium id (registered when this module is imported)
+ENV_ID = "foamlab/FoamHandGoal-v0"
 
 #: goal coordinates: absolute metres (the paper leaves this open), or centimetres from
 #: the rest pose (the observation's scaling)
@@ -45,6 +63,10 @@ class FoamHandGoalEnv(gym.Env):
     ``step_size`` per tendon; ``action="absolute"``: an action in [-1, 1] is mapped
     onto [low, high] and sets the activations outright.
 
+    ``success_cm``: a step whose mean fingertip distance from the goal is within this
+    many centimetres reports ``info["is_success"] = True`` (Gymnasium's and
+    stable-baselines3's convention; the episode goes on to ``max_steps`` either way).
+
     ``n_simulations`` counts the samples that put reinforcement learning on the same
     axis as the supervised learners: every simulator solve, and every goal drawn from
     ``goal_pool`` (each is a pose somebody solved). The rest pose every episode starts
@@ -63,8 +85,14 @@ class FoamHandGoalEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, simulator, max_steps=5, step_size=0.25, low=0.0, high=1.0,
-                 goal_pool=None, seed=None, reservoir_size=20000, goal_units="m", action="delta"):
+                 goal_pool=None, seed=None, reservoir_size=20000, goal_units="m", action="delta",
+                 success_cm=0.5):
         super().__init__()
+        if isinstance(success_cm, bool) or not isinstance(success_cm, (int, float, np.integer, np.floating)):
+            raise TypeError(f"success_cm must be a number of centimetres, got {type(success_cm).__name__}")
+        if not (np.isfinite(success_cm) and success_cm >= 0):
+            raise ValueError(f"success_cm must be a distance in cm >= 0, got {success_cm!r}")
+        self.success_cm = float(success_cm)
         self.sim, self.max_steps, self.step_size = simulator, int(max_steps), float(step_size)
         self.low, self.high = low, high
         if goal_units not in GOAL_UNITS:
@@ -157,7 +185,8 @@ class FoamHandGoalEnv(gym.Env):
         self._t += 1
         obs = self._obs()
         reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
-        return obs, reward, False, self._t >= self.max_steps, {"converged": res.converged}
+        info = {"converged": res.converged, "is_success": bool(-reward <= self.success_cm)}
+        return obs, reward, False, self._t >= self.max_steps, info
 
     def get_state(self) -> dict:
         """Everything a continued run needs from this environment: its random state,
@@ -211,6 +240,10 @@ class FoamHandGoalEnv(gym.Env):
         d = d.reshape(d.shape[:-1] + (-1, 3))
         to_cm = 100.0 if self.goal_units == "m" else 1.0
         return -to_cm * np.linalg.norm(d, axis=-1).mean(axis=-1)
+
+
+if ENV_ID not in gym.registry:           # once, however often the module is reloaded
+    gym.register(id=ENV_ID, entry_point=FoamHandGoalEnv)
 
 
 # ------------------------------------------------------------ resumable training

@@ -249,6 +249,28 @@ def test_goal_environment_follows_the_gymnasium_api(finger):
     assert env.n_simulations == calls + 1
 
 
+def test_the_environment_is_registered_with_gymnasium_and_reports_success(finger):
+    import gymnasium
+
+    from foamlab.ik.rl import ENV_ID, FoamHandGoalEnv
+
+    assert ENV_ID == "foamlab/FoamHandGoal-v0" and ENV_ID in gymnasium.registry
+    env = gymnasium.make(ENV_ID, simulator=foamlab.Simulator(finger), max_steps=3, seed=0, success_cm=0.5)
+    assert isinstance(env.unwrapped, FoamHandGoalEnv) and env.unwrapped.max_steps == 3
+    env.reset(seed=0)
+    rest = env.unwrapped.sim.hand.rest_fingertips()
+    env.unwrapped.set_goal(rest)
+    _, reward, _, _, info = env.step(np.zeros(2, np.float32))          # staying at rest reaches it
+    assert info["is_success"] is True and -reward <= 0.5
+    env.unwrapped.set_goal(rest + [0.0, 0.0, 0.02])                    # 2 cm above: not reached at rest
+    _, reward, _, _, info = env.step(np.zeros(2, np.float32))
+    assert info["is_success"] is False and -reward > 0.5
+    with pytest.raises(TypeError, match="success_cm must be a number"):
+        FoamHandGoalEnv(foamlab.Simulator(finger), success_cm="5 mm")
+    with pytest.raises(ValueError, match="success_cm must be a distance"):
+        FoamHandGoalEnv(foamlab.Simulator(finger), success_cm=-1.0)
+
+
 def test_ddpg_her_trains_and_predicts(finger_data):
     hand, train, test = finger_data
     model = learners.DDPGHER(foamlab.Simulator(hand), total_timesteps=120, learning_starts=40,
