@@ -9,6 +9,8 @@ the datasets keyed by its digest stay valid on a machine that rounds differently
 from __future__ import annotations
 
 import argparse
+import logging
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,11 +19,15 @@ from foamlab.hands.builders import BUILDERS
 from foamlab.hands.catalogue import DATA_DIR, reproducible_surface
 from foamlab.model.hand import Hand
 
+logger = logging.getLogger(__name__)
+
 HANDS = tuple(BUILDERS)
 
 
 def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False):
-    """Build one shipped hand and save it (and its surface); returns the saved path."""
+    """Build one shipped hand and save it (and its surface); returns the saved path.
+    What it wrote (or kept) is logged at INFO on ``foamlab.hands.build``; the command line
+    shows it."""
     out = Path(out) if out else DATA_DIR / f"{name}.json"
     options = {k: v for k, v in (("max_volume", max_volume), ("edge_length", edge_length)) if v is not None}
     if name not in BUILDERS:
@@ -36,19 +42,19 @@ def build(name, out=None, max_volume=None, edge_length=None, open_slivers=False)
         hand = builder.build(**options, shape=surface)
     kept = _kept_hand(hand, out)
     if kept is not None:
-        print(f"{hand}: the same as {out} to float rounding; kept that file (its digest "
-              f"{kept.digest()[:12]} keys the datasets and results made with it)")
+        logger.info("%s: the same as %s to float rounding; kept that file (its digest %s keys the "
+                    "datasets and results made with it)", hand, out, kept.digest()[:12])
         return out
     if builder.SHIPS_SURFACE:
         stl, exact = out.with_suffix(".stl"), out.with_name(out.stem + "_surface.npz")
         surface.export(stl)
         np.savez_compressed(exact, vertices=surface.vertices, faces=surface.faces.astype(np.int32))
-        print(f"surface -> {stl} (float32), {exact} (the exact one it was meshed from)")
+        logger.info("surface -> %s (float32), %s (the exact one it was meshed from)", stl, exact)
     path = hand.save(out)
-    print(f"{hand} -> {path}")
-    print(hand.metadata["mesh_quality"])
+    logger.info("%s -> %s", hand, path)
+    logger.info("%s", hand.metadata["mesh_quality"])
     for tendon, nodes in hand.tendons.items():
-        print(f"  {tendon}: {len(nodes)} nodes")
+        logger.info("  %s: %d nodes", tendon, len(nodes))
     return path
 
 
@@ -76,11 +82,19 @@ def main(argv=None):
     names = HANDS if args.hand == "all" else (args.hand,)
     if args.out and len(names) > 1:
         parser.error("--out names one file: build one hand at a time with it")
+    shown = logging.StreamHandler(sys.stdout)          # the command line shows what build logs
+    shown.setFormatter(logging.Formatter("%(message)s"))
+    level = logger.level
+    logger.addHandler(shown)
+    logger.setLevel(logging.INFO)
     try:
         for name in names:
             build(name, args.out, args.max_volume, args.edge_length, args.open_slivers)
     except ValueError as err:
         parser.error(str(err))
+    finally:
+        logger.removeHandler(shown)
+        logger.setLevel(level)
 
 
 if __name__ == "__main__":

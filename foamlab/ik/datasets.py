@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import os
 import platform
 import shutil
@@ -49,6 +50,8 @@ from foamlab.model.hand import Hand
 from foamlab.model.material import Material
 from foamlab.sim.simulator import Simulator
 from foamlab.sim.warmstart import Reservoir, solve_chain, tendon_groups
+
+logger = logging.getLogger(__name__)
 
 __all__ = ["Dataset", "sample_activations", "locality_chunks", "tendon_groups", "generate", "solve_poses",
            "main"]
@@ -394,8 +397,8 @@ def generate(hand="four_finger", n=1000, *, seed=0, low=0.0, high=1.0, out=None,
                 on_chunk(k, len(results), len(chunks))
     except KeyboardInterrupt:
         if parts is not None:
-            print(f"\ninterrupted: {len(results)} of {len(chunks)} chunks are saved in {parts}; "
-                  f"run the same command again to resume")
+            logger.warning("interrupted: %d of %d chunks are saved in %s; run the same command again "
+                           "to resume", len(results), len(chunks), parts)
         raise
     finally:
         if bar is not None:

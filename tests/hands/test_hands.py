@@ -291,10 +291,13 @@ def test_a_surface_is_replaced_by_the_shipped_one_only_when_it_is_the_same():
     assert hands.reproducible_surface("my_hand", rounded) is rounded     # nothing shipped by that name
 
 
-def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys):
+def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys, caplog):
+    import logging
+
     from foamlab.hands import build as build_hands
 
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
+    assert f"-> {tmp_path / 'g.json'}" in capsys.readouterr().out       # the command line shows it
     assert foamlab.Hand.load(tmp_path / "g.json").differences(hands.gripper(), atol=1e-12) == []
     assert trimesh.load(tmp_path / "g.stl").is_watertight
     with np.load(tmp_path / "g_surface.npz") as exact:
@@ -303,6 +306,9 @@ def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys):
     (tmp_path / "g.json").write_bytes(written.replace(b'"name": "gripper"', b'"name": "kept"'))
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
     assert "kept that file" in capsys.readouterr().out
+    with caplog.at_level(logging.INFO, logger="foamlab.hands.build"):   # the library logs, prints nothing
+        build_hands.build("gripper", tmp_path / "g.json")
+    assert "kept that file" in caplog.text and capsys.readouterr().out == ""
     assert foamlab.Hand.load(tmp_path / "g.json").metadata["name"] == "kept"     # not rewritten
     with pytest.raises(SystemExit):
         build_hands.main(["--hand", "all", "--out", str(tmp_path / "x.json")])

@@ -243,7 +243,7 @@ def test_small_jobs_run_in_process_and_big_ones_feed_every_worker():
     assert ds.metadata["workers"] == 1 and ds.metadata["workers_asked"] == 2
 
 
-def test_resuming_with_other_workers_keeps_the_parts(tmp_path, finger, monkeypatch):
+def test_resuming_with_other_workers_keeps_the_parts(tmp_path, finger, monkeypatch, caplog, capsys):
     out = tmp_path / "ds.npz"
     monkeypatch.setattr(datasets, "SMALL_JOB", 0)
     calls = []
@@ -255,6 +255,11 @@ def test_resuming_with_other_workers_keeps_the_parts(tmp_path, finger, monkeypat
     with pytest.raises(KeyboardInterrupt):          # one worker: chunks of 250 would be 1; ask 4
         generate(finger, 8, seed=0, high=0.3, chunk_size=4, out=out, progress=False,
                  on_chunk=stop_after_first)
+    # the library says so through logging (a warning), not print
+    said = [r for r in caplog.records if r.name == "foamlab.ik.datasets"]
+    assert len(said) == 1 and said[0].levelname == "WARNING"
+    assert "interrupted: 1 of 2 chunks are saved in" in said[0].getMessage()
+    assert "interrupted" not in capsys.readouterr().out
     manifest = json.loads((tmp_path / "ds.npz.parts" / "manifest.json").read_text())
     assert manifest["chunk_size"] == 4
     ds = generate(finger, 8, seed=0, high=0.3, chunk_size=250, n_workers=1, out=out, progress=False)
