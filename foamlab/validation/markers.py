@@ -418,7 +418,7 @@ class MarkerModel:
             fingers.append(None)
             pos.append(base + a * e1 + b * e2)
         return cls(hand, names, kinds, fingers, np.array(pos), height=height,
-                   metadata={"layout": "foamlab.validation.mocap.MarkerModel.for_hand", "offset": offset,
+                   metadata={"layout": "foamlab.validation.markers.MarkerModel.for_hand", "offset": offset,
                              "along": list(along), "hand": hand.metadata.get("name", "hand")})
 
     def table(self) -> list:
