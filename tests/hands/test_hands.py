@@ -158,7 +158,8 @@ def test_every_hand_works_everywhere(name, tmp_path):
     studio (07) for each shipped hand: its tendon count drives every widget."""
     from foamlab.ik import datasets, learners
     from foamlab.view import live, scene as viz
-    from foamlab.lab import teleop
+    from foamlab.lab.mapping import GloveMapping
+    from foamlab.lab.operator import synthetic_session
     from foamlab.design.studio import RoutingStudio
 
     hand = hands.get(name)
@@ -174,9 +175,9 @@ def test_every_hand_works_everywhere(name, tmp_path):
     assert ds.n_unconverged == 0 and ds.activations.shape == (12, n)
     for learner in (learners.NearestNeighbor(), learners.Ridge()):
         assert learner.fit(ds.fingertips, ds.activations).predict(ds.fingertips[:3]).shape == (3, n)
-    session = teleop.synthetic_session(tmp_path / "glove.sqlite", hand.tendon_names, repetitions=2)
+    session = synthetic_session(tmp_path / "glove.sqlite", hand.tendon_names, repetitions=2)
     d = session.arrays()
-    mapping = teleop.GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
+    mapping = GloveMapping().fit(d["angles"], d["activations"], d["pose_id"])
     assert mapping.predict(d["angles"][:2]).shape == (2, n)
     assert "SYNTHETIC" in session.metadata["source"]
     studio = RoutingStudio(hand)
@@ -285,10 +286,13 @@ def test_a_surface_is_replaced_by_the_shipped_one_only_when_it_is_the_same():
     assert hands.reproducible_surface("my_hand", rounded) is rounded     # nothing shipped by that name
 
 
-def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys):
+def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys, caplog):
+    import logging
+
     from foamlab.hands import build as build_hands
 
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
+    assert f"-> {tmp_path / 'g.json'}" in capsys.readouterr().out       # the command line shows it
     assert foamlab.Hand.load(tmp_path / "g.json").differences(hands.gripper(), atol=1e-12) == []
     assert trimesh.load(tmp_path / "g.stl").is_watertight
     with np.load(tmp_path / "g_surface.npz") as exact:
@@ -297,6 +301,9 @@ def test_build_hands_cli_writes_hand_and_surface(tmp_path, capsys):
     (tmp_path / "g.json").write_bytes(written.replace(b'"name": "gripper"', b'"name": "kept"'))
     build_hands.main(["--hand", "gripper", "--out", str(tmp_path / "g.json")])
     assert "kept that file" in capsys.readouterr().out
+    with caplog.at_level(logging.INFO, logger="foamlab.hands.build"):   # the library logs, prints nothing
+        build_hands.build("gripper", tmp_path / "g.json")
+    assert "kept that file" in caplog.text and capsys.readouterr().out == ""
     assert foamlab.Hand.load(tmp_path / "g.json").metadata["name"] == "kept"     # not rewritten
     with pytest.raises(SystemExit):
         build_hands.main(["--hand", "all", "--out", str(tmp_path / "x.json")])
