@@ -14,13 +14,13 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import qdldl
 import scipy.sparse as sp
 
 from foamlab._util import whole
 from foamlab.model.hand import Hand, tension_limits
 from foamlab.model.material import Material
 from foamlab.sim import fem
+from foamlab.sim.factors import LINEAR_SOLVERS, EquilibriumFactor, FactorCache
 
 __all__ = ["Simulator", "SolveResult", "SolverError",
            "DEFAULT_TENDON_STIFFNESS", "DEFAULT_PIN_STIFFNESS", "DEFAULT_FORCE_TOL"]
@@ -88,104 +88,97 @@ class SolveResult:
                 f"{self.residual:.2e} N, energy {self.energy:.6g} J>")
 
 
-class _CholmodFactor:
-    """Supernodal Cholesky (CHOLMOD via cvxopt): symbolic analysis once per pattern,
-    numeric refactorisation per Newton step. Fails (returns False) if not PD."""
+class _MeshData:
+    """What a simulator precomputes of the mesh and material alone, shared by every
+    simulator of that mesh (:meth:`Simulator.copy`, :meth:`Simulator.with_hand`): rest
+    shape operators, lumped masses, and the element part of the Hessian's sparsity
+    pattern (its sorted upper-triangle keys col * n_dof + row with the diagonal's, and
+    where each element entry falls among them). Never written after construction."""
 
-    name = "cholmod"
+    def __init__(self, nodes, tets, material):
+        self.nodes_source, self.tets_source, self.material = nodes, tets, material
+        self.rest = np.ascontiguousarray(nodes, dtype=float)
+        self.tets = np.ascontiguousarray(tets, dtype=np.int64)
+        self.n_nodes = self.rest.shape[0]
+        self.Dm_inv, self.vol = fem.rest_shape_operators(self.rest, self.tets)
+        masses = np.zeros(self.n_nodes)
+        np.add.at(masses, self.tets.ravel(), np.repeat(material.density * self.vol / 4.0, 4))
+        self.masses = masses
+        n_dof = self.n_dof = 3 * self.n_nodes
+        rows, cols = _block_indices(self.tets)
+        self.elem_entries = rows.size
+        self.elem_upper = rows <= cols
+        key = cols[self.elem_upper].astype(np.int64) * n_dof + rows[self.elem_upper]
+        self.diag_key = np.arange(n_dof, dtype=np.int64) * n_dof + np.arange(n_dof)
+        self.keys, inverse = np.unique(np.concatenate([key, self.diag_key]), return_inverse=True)
+        self.elem_inverse = inverse.ravel()[:key.size]
 
-    def __init__(self, pattern):
-        from cvxopt import cholmod, matrix, spmatrix
-        self._cholmod, self._matrix = cholmod, matrix
-        cols = np.repeat(np.arange(pattern.n_dof), np.diff(pattern.indptr))
-        self._A = spmatrix(np.ones(pattern.nnz), pattern.indices.astype(int).tolist(),
-                           cols.tolist(), (pattern.n_dof, pattern.n_dof))
-        # CHOLMOD's supernodal factor with its default ordering (AMD or METIS)
-        cholmod.options["supernodal"] = 2
-        self._A.V = matrix(np.where(pattern.indices == cols, 1.0, 0.0))
-        self._F = cholmod.symbolic(self._A, uplo="U")
-        self._rhs = self._rhs_view = None
-
-    def factorize(self, data) -> bool:
-        self._A.V = self._matrix(data)
-        try:
-            self._cholmod.numeric(self._A, self._F)
-        except ArithmeticError:
+    def serves(self, hand, material) -> bool:
+        """Whether this is the precomputation for ``hand``'s mesh and ``material``."""
+        if material != self.material:
             return False
-        return True
-
-    def solve(self, b):
-        b = np.asarray(b, dtype=float)
-        if b.ndim == 1:
-            # reuse one cvxopt matrix and a numpy view of it: no conversions per solve
-            if self._rhs is None:
-                self._rhs = self._matrix(0.0, (b.size, 1))
-                self._rhs_view = np.asarray(memoryview(self._rhs)).reshape(-1)
-            self._rhs_view[:] = b
-            self._cholmod.solve(self._F, self._rhs)
-            return self._rhs_view.copy()
-        B = self._matrix(b)
-        self._cholmod.solve(self._F, B)
-        return np.array(B).reshape(b.shape)
-
-
-class _QdldlFactor:
-    """LDL^T (QDLDL) with the AMD ordering and elimination tree reused; PD is checked
-    on the pivots."""
-
-    name = "qdldl"
-
-    def __init__(self, pattern):
-        self._pattern = pattern
-        self._solver = None
-
-    def factorize(self, data) -> bool:
-        U = self._pattern.matrix(data)
-        try:
-            if self._solver is None:
-                self._solver = qdldl.Solver(U, upper=True)
-            else:
-                self._solver.update(U, upper=True)
-        except Exception:  # zero pivot: singular
-            return False
-        return bool(self._solver.factors()[1].min() > 0)
-
-    def solve(self, b):
-        b = np.asarray(b, dtype=float)
-        if b.ndim == 1:
-            return self._solver.solve(b)
-        return np.column_stack([self._solver.solve(b[:, i]) for i in range(b.shape[1])])
-
-
-_FACTORS = {"cholmod": _CholmodFactor, "qdldl": _QdldlFactor}
+        same = lambda a, b: a is b or (np.shape(a) == np.shape(b) and np.array_equal(a, b))
+        return same(hand.nodes, self.nodes_source) and same(hand.tets, self.tets_source)
 
 
 class _Pattern:
-    """The fixed sparsity pattern of the Hessian and scatter maps into it.
+    """The fixed sparsity pattern of the Hessian and scatter maps into it: the mesh's
+    element pattern (:class:`_MeshData`) with the tendons' dense blocks over their nodes
+    (``unions``) merged in.
 
-    The upper triangle is stored in CSC order for QDLDL; each element/tendon/pin
-    entry knows its slot (lower-triangle entries map to -1 and are skipped).
+    The upper triangle is stored in CSC order for QDLDL; each element/tendon entry knows
+    its slot (lower-triangle entries map to -1 and are skipped). The slots are those of
+    np.unique over all the upper-triangle keys at once (the sorted distinct keys), found
+    by inserting the tendons' new keys into the mesh's sorted ones: a routing edit costs
+    a merge, not a sort of every element entry.
     """
 
-    def __init__(self, n_dof, blocks):
-        rows = np.concatenate([r for r, _ in blocks])
-        cols = np.concatenate([c for _, c in blocks])
-        self.coo_rows, self.coo_cols = rows, cols
-        upper = rows <= cols
-        key = cols[upper].astype(np.int64) * n_dof + rows[upper]
-        uniq, inverse = np.unique(key, return_inverse=True)
-        slots = np.full(rows.size, -1, dtype=np.int64)
-        slots[upper] = inverse.ravel()
-        self.slots = slots
+    def __init__(self, mesh: _MeshData, unions):
+        n_dof = self.n_dof = mesh.n_dof
+        self._mesh, self._unions = mesh, [np.asarray(u) for u in unions]
+        tendon = [_block_indices(u[None, :]) for u in self._unions]
+        t_rows = np.concatenate([r for r, _ in tendon]) if tendon else np.zeros(0, np.int64)
+        t_cols = np.concatenate([c for _, c in tendon]) if tendon else np.zeros(0, np.int64)
+        t_upper = t_rows <= t_cols
+        t_key = t_cols[t_upper].astype(np.int64) * n_dof + t_rows[t_upper]
+        old = mesh.keys
+        t_distinct = np.unique(t_key)
+        pos = np.searchsorted(old, t_distinct)
+        known = pos < old.size
+        known[known] = old[pos[known]] == t_distinct[known]
+        uniq = np.insert(old, pos[~known], t_distinct[~known])
+        # where each of the mesh's keys went: shifted by the new keys inserted before it
+        shift = np.cumsum(np.bincount(pos[~known], minlength=old.size + 1))[:old.size]
+        moved = np.arange(old.size) + shift
+        self.elem_slots = np.full(mesh.elem_entries, -1, dtype=np.int64)
+        self.elem_slots[mesh.elem_upper] = moved[mesh.elem_inverse]
+        self.tendon_slots = np.full(t_rows.size, -1, dtype=np.int64)
+        self.tendon_slots[t_upper] = np.searchsorted(uniq, t_key)
         self.indices = (uniq % n_dof).astype(np.int32)
         col = uniq // n_dof
         self.indptr = np.concatenate([[0], np.cumsum(np.bincount(col, minlength=n_dof))]).astype(np.int32)
         self.nnz = uniq.size
-        self.n_dof = n_dof
-        bounds = np.cumsum([0] + [r.size for r, _ in blocks])
-        self.block_slots = [slots[bounds[i]:bounds[i + 1]] for i in range(len(blocks))]
-        diag_key = np.arange(n_dof, dtype=np.int64) * n_dof + np.arange(n_dof)
-        self.diag_slots = np.searchsorted(uniq, diag_key)
+        self.diag_slots = np.searchsorted(uniq, mesh.diag_key)
+
+    def serves(self, mesh: _MeshData, unions) -> bool:
+        """Whether this is the pattern of this mesh with tendon blocks over ``unions``."""
+        return (mesh is self._mesh and len(unions) == len(self._unions)
+                and all(np.array_equal(u, v) for u, v in zip(unions, self._unions)))
+
+    @property
+    def coo_rows(self) -> np.ndarray:
+        """Row of every entry: element blocks, tendon blocks, then the diagonal."""
+        return self._coo()[0]
+
+    @property
+    def coo_cols(self) -> np.ndarray:
+        return self._coo()[1]
+
+    def _coo(self):
+        blocks = [_block_indices(self._mesh.tets)] + [_block_indices(u[None, :]) for u in self._unions]
+        diag = np.arange(self.n_dof)
+        blocks.append((diag, diag))
+        return np.concatenate([r for r, _ in blocks]), np.concatenate([c for _, c in blocks])
 
     def matrix(self, data) -> sp.csc_matrix:
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n_dof, self.n_dof))
@@ -200,12 +193,18 @@ def _block_indices(node_lists: np.ndarray):
 
 
 _CONSTRUCTOR_SETTINGS = ("tendon_stiffness", "pin_stiffness", "gravity", "force_tol", "max_iter",
-                         "strict", "linear_solver", "max_tension")
+                         "strict", "linear_solver", "max_tension", "tendon_slack")
+#: the settings that are one per tendon: a simulator of another hand takes the hand's own
+_PER_TENDON_SETTINGS = ("max_tension", "tendon_slack")
 
 
-def _simulator_from_settings(hand, material, settings):
-    """A Simulator with these settings and fresh solver state (copy, pickling)."""
-    sim = Simulator(hand, material, **{k: settings[k] for k in _CONSTRUCTOR_SETTINGS})
+def _simulator_from_settings(hand, material, settings, shared=None):
+    """A Simulator with these settings and fresh solver state (copy, pickling); ``shared``
+    is a simulator whose mesh precomputation (and, for the same tendons, sparsity pattern)
+    the new one takes instead of computing its own."""
+    sim = Simulator.__new__(Simulator)
+    sim._shared_setup = shared
+    sim.__init__(hand, material, **{k: settings[k] for k in _CONSTRUCTOR_SETTINGS if k in settings})
     for name, value in settings.items():
         if name not in _CONSTRUCTOR_SETTINGS:
             setattr(sim, name, value)
@@ -230,6 +229,9 @@ class Simulator:
         {name: value}; None (default) takes the hand's ``max_tension`` (no limit unless
         the hand sets one). A tendon at its limit pulls with that force and contracts no
         further (see fem.tendon_terms for the energy).
+    tendon_slack : extra length of each tendon as a fraction of its rest length l_0
+        (one number, one per tendon or {name: value}; None, the default, is none): see
+        :meth:`set_tendon_slack`.
 
     Example
     -------
@@ -246,7 +248,7 @@ class Simulator:
                  pin_stiffness: float = DEFAULT_PIN_STIFFNESS,
                  gravity=(0.0, 0.0, -9.81), force_tol: float = DEFAULT_FORCE_TOL,
                  max_iter: int = 50, strict: bool = False, linear_solver: str = "cholmod",
-                 max_tension=None):
+                 max_tension=None, tendon_slack=None):
         if not isinstance(hand, Hand):
             raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.hand = hand
@@ -264,8 +266,8 @@ class Simulator:
             raise ValueError(f"max_iter must be >= 1, got {max_iter}")
         self.max_iter = int(max_iter)
         self.strict = bool(strict)
-        if linear_solver not in _FACTORS:
-            raise ValueError(f"linear_solver must be one of {sorted(_FACTORS)}, got {linear_solver!r}")
+        if linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver must be one of {sorted(LINEAR_SOLVERS)}, got {linear_solver!r}")
         self.linear_solver = linear_solver
         limit = hand.max_tension if max_tension is None else tension_limits(max_tension, hand.tendon_names)
         #: (n_tendons,) N, inf where a tendon has no limit
@@ -292,13 +294,17 @@ class Simulator:
         #: tendons would pull harder than this (N) is first solved with softer tendons
         #: (:meth:`_soft_start`); None turns that off
         self.soft_start_force = SOFT_START_FORCE
-        self._setup()
+        shared, self._shared_setup = getattr(self, "_shared_setup", None), None
+        self._setup(shared)
+        self.set_tendon_slack(tendon_slack)
 
     def copy(self) -> "Simulator":
         """A new Simulator with this one's hand and settings and none of its solver
         state (held factorisation, warm-start memory): for a second, independent user
         of the same model, e.g. a learner that evaluates while it trains. A pickled
-        Simulator (sent to a worker process) unpickles as such a copy.
+        Simulator (sent to a worker process) unpickles as such a copy. The copy shares
+        this one's precomputation of the mesh and sparsity pattern (never written
+        after set-up), so making it costs little.
 
         Example
         -------
@@ -307,7 +313,44 @@ class Simulator:
         >>> sim.copy().force_tol
         1e-06
         """
-        return _simulator_from_settings(self.hand, self.material, self._settings())
+        return _simulator_from_settings(self.hand, self.material, self._settings(), shared=self)
+
+    def with_hand(self, hand: Hand, **options) -> "Simulator":
+        """A new Simulator of ``hand`` with this one's material and settings (``options``,
+        Simulator's keyword arguments, override them), as ``Simulator(hand, material,
+        ...)`` would make it, and answering bit for bit as that one does. Where ``hand``
+        has this one's mesh (nodes and tets), e.g. after a routing edit
+        (:meth:`foamlab.Hand.with_routing`), it takes this simulator's mesh precomputation
+        (rest shape operators, masses, the element sparsity pattern) and only adds the
+        tendons: how the design studio re-makes its simulator on every edit. The settings
+        that are one per tendon (max_tension, tendon_slack) come from ``hand`` (its own
+        force limits, no slack) unless ``options`` give them.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> hand = foamlab.hands.four_finger()
+        >>> sim = foamlab.Simulator(hand, force_tol=1e-6)
+        >>> r = foamlab.model.routing.Routing.from_hand(hand)
+        >>> r.remove_tendon("finger1_left")
+        >>> edited = sim.with_hand(hand.with_routing(r))
+        >>> edited.hand.n_tendons, edited.force_tol
+        (9, 1e-06)
+        >>> a = np.full(9, 0.3)
+        >>> fresh = foamlab.Simulator(hand.with_routing(r), force_tol=1e-6)
+        >>> bool(np.array_equal(edited.solve(a).x, fresh.solve(a).x))
+        True
+        """
+        if not isinstance(hand, Hand):
+            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+        settings = {k: v for k, v in self._settings().items() if k not in _PER_TENDON_SETTINGS}
+        unknown = sorted(set(options) - set(_CONSTRUCTOR_SETTINGS) - {"material"})
+        if unknown:
+            raise TypeError(f"with_hand got unknown option(s) {unknown}; Simulator takes "
+                            f"material and {', '.join(_CONSTRUCTOR_SETTINGS)}")
+        material = options.pop("material", None) or self.material
+        settings.update(options)
+        return _simulator_from_settings(hand, material, settings, shared=self)
 
     def __reduce__(self):
         # what copy() keeps (hand and settings), not the solver state: the factor is a
@@ -320,24 +363,25 @@ class Simulator:
         return {name: getattr(self, name) for name in names}
 
     # --------------------------------------------------------------- set-up
-    def _setup(self):
+    def _setup(self, shared=None):
         hand = self.hand
-        self.rest = np.ascontiguousarray(hand.nodes, dtype=float)
+        # the mesh's part: from the simulator this one is made from, if it has this mesh
+        mesh = shared._mesh if shared is not None and shared._mesh.serves(hand, self.material) else None
+        self._mesh = mesh = mesh if mesh is not None else _MeshData(hand.nodes, hand.tets, self.material)
+        self.rest = mesh.rest
         self.n_nodes = hand.n_nodes
-        self._tets = np.ascontiguousarray(hand.tets, dtype=np.int64)
-        self._Dm_inv, self._vol = fem.rest_shape_operators(self.rest, self._tets)
+        self._tets = mesh.tets
+        self._Dm_inv, self._vol = mesh.Dm_inv, mesh.vol
         self._mu, self._lam = self.material.mu, self.material.lam
-        masses = np.zeros(self.n_nodes)
-        np.add.at(masses, self._tets.ravel(), np.repeat(self.material.density * self._vol / 4.0, 4))
-        self.masses = masses
-        self._gravity_force = masses[:, None] * self.gravity[None, :]
+        self.masses = mesh.masses
+        self._gravity_force = self.masses[:, None] * self.gravity[None, :]
         # tendon points bound into the mesh (foamlab.model.routing: via points, patches; a
         # node-bound tendon has one node per point)
         emb = self._embedding = hand.embedding()
         self._union_ptr, self._union_nodes, self._w_local = emb.local_index()
         unions = [self._union_nodes[self._union_ptr[t]:self._union_ptr[t + 1]] for t in range(emb.n_tendons)]
-        self.rest_lengths = hand.tendon_rest_lengths if unions else np.zeros(0)
-        self.max_contraction = np.asarray(hand.max_contraction, dtype=float).copy()
+        self._l0 = hand.tendon_rest_lengths if unions else np.zeros(0)
+        self._m = np.asarray(hand.max_contraction, dtype=float).copy()
         self._pins = hand.pins.astype(np.int64)
         # fingertip averaging operator S: (3 F, 3 n)
         rows, cols, vals = [], [], []
@@ -348,28 +392,92 @@ class Simulator:
                 vals += [1.0 / len(idx)] * len(idx)
         self._tip_op = sp.csr_matrix((vals, (rows, cols)), shape=(3 * hand.n_fingers, 3 * self.n_nodes))
         # Hessian pattern: element blocks, tendon blocks, pin diagonal (+ full diagonal)
-        n_dof = 3 * self.n_nodes
-        blocks = [_block_indices(self._tets)]
-        for u in unions:
-            blocks.append(_block_indices(np.asarray(u)[None, :]))
-        diag = np.arange(n_dof)
-        blocks.append((diag, diag))
-        self._pattern = _Pattern(n_dof, blocks)
-        self._elem_slots = self._pattern.block_slots[0]
-        self._tendon_slots = (np.concatenate(self._pattern.block_slots[1:-1])
-                              if unions else np.zeros(0, np.int64))
+        same = shared is not None and shared._pattern.serves(mesh, unions)
+        self._pattern = shared._pattern if same else _Pattern(mesh, unions)
+        self._elem_slots = self._pattern.elem_slots
+        self._tendon_slots = self._pattern.tendon_slots
         self._base_data = np.zeros(self._pattern.nnz)
         pin_dof = (3 * self._pins[:, None] + np.arange(3)).ravel()
         self._base_data[self._pattern.diag_slots[pin_dof]] = self.pin_stiffness
         self._tendon_hess = np.zeros(sum((3 * len(u)) ** 2 for u in unions))
         self._data = np.zeros(self._pattern.nnz)
-        self._data_axial = self._factor_axial = np.zeros(hand.n_tendons, dtype=bool)
-        # Two factors with the same symbolic analysis: a refactorisation goes into the
-        # spare, so a failed one (indefinite Hessian) leaves the last good factor usable.
-        self._factor = _FACTORS[self.linear_solver](self._pattern)
-        self._spare = _FACTORS[self.linear_solver](self._pattern)
-        self._storage = None         # a third factor, made when first needed (_try_factorize)
+        # the rotation of factorisations (current, spare, kept at an equilibrium); the
+        # factors themselves (and their symbolic analyses) are made when first needed
+        self._factors = FactorCache(self.linear_solver, self._pattern, hand.n_tendons)
         self.forget()
+
+    # ------------------------------------------------------------ tendon slack
+    @property
+    def rest_lengths(self) -> np.ndarray:
+        """The length (m) each tendon contracts from: l_0 (1 + slack), l_0 its rest
+        length in the mesh (``hand.tendon_rest_lengths``)."""
+        return self._rest_lengths
+
+    @property
+    def max_contraction(self) -> np.ndarray:
+        """The contraction level of activation 1 per tendon, as a fraction of
+        :attr:`rest_lengths`: hand.max_contraction / (1 + slack), so that activation 1
+        still shortens a tendon by l_0 hand.max_contraction."""
+        return self._max_contraction
+
+    @property
+    def tendon_slack(self) -> np.ndarray:
+        """(n_tendons,) the slack set by :meth:`set_tendon_slack` (0: none)."""
+        return self._slack.copy()
+
+    def set_tendon_slack(self, slack) -> None:
+        """Give each tendon extra length ``slack`` (a fraction of its rest length l_0: one
+        number, one per tendon or {tendon name: value}; None or 0: none): the tendon is
+        then l_0 (1 + slack) long and contracts to l_c = l_0 (1 + slack - a m) at activation
+        a (m = hand.max_contraction): slack takes up the first l_0 slack of contraction, a
+        negative slack is a pre-tension. Activation 1 still shortens the tendon by l_0 m,
+        so the sensitivities (:meth:`node_jacobian`) stay derivatives by the activation.
+        How a fit (foamlab.validation.identify) gives each tendon the contraction it
+        measured. The factorisation held for warm starts stays: it only preconditions the
+        next solve's first steps (whose line search judges them on the new energy);
+        sensitivities always factor afresh.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> l0 = sim.rest_lengths.copy()
+        >>> sim.set_tendon_slack(0.1)
+        >>> bool(np.allclose(sim.contracted_lengths(np.full(10, 1.0)), l0 * (1.1 - 0.5)))
+        True
+        >>> sim.set_tendon_slack(None); bool(np.array_equal(sim.rest_lengths, l0))
+        True
+        """
+        names = self.hand.tendon_names
+        if slack is None:
+            o = np.zeros(len(names))
+        elif isinstance(slack, dict):
+            unknown = [k for k in slack if k not in names]
+            if unknown:
+                raise ValueError(f"tendon_slack names unknown tendon(s) {unknown}; this hand's tendons "
+                                 f"are {', '.join(names)}")
+            o = np.zeros(len(names))
+            for k, v in slack.items():
+                o[names.index(k)] = _number(v, f"the slack of tendon {k!r}")
+        else:
+            try:
+                if isinstance(slack, (str, bytes)):
+                    raise TypeError
+                o = np.asarray(slack, dtype=float)
+            except (TypeError, ValueError):
+                raise TypeError(f"tendon_slack must be a number, {len(names)} numbers (one per tendon) or "
+                                f"{{tendon name: slack}}, got {type(slack).__name__}") from None
+            if o.ndim == 0:
+                o = np.full(len(names), float(o))
+            if o.shape != (len(names),):
+                raise ValueError(f"tendon_slack must have one value per tendon ({len(names)}: "
+                                 f"{', '.join(names)}), got shape {o.shape}")
+        if not np.all(np.isfinite(o)) or np.any(o <= -1):
+            raise ValueError(f"tendon_slack must be finite fractions of the rest length above -1 "
+                             f"(a tendon cannot be shorter than nothing), got {np.round(o, 6).tolist()}")
+        self._slack = o.copy()
+        self._rest_lengths = self._l0 * (1.0 + o)
+        self._max_contraction = self._m / (1.0 + o)
 
     def forget(self):
         """Drop what earlier solves left for later ones (the factorised Hessian and
@@ -389,30 +497,37 @@ class Simulator:
         >>> bool(np.array_equal(a, b))
         True
         """
-        self._factor_valid = False   # does self._factor hold a recent positive definite Hessian?
-        self._factor_owner = None    # the SolveResult whose solve left self._factor
-        self._memory = None          # quasi-Newton curvature pairs on top of self._factor
+        self._factors.reset()
         self._tau = 1e-4             # last diagonal shift that made the Hessian PD
-        # the exact factor at one equilibrium, kept out of the factor rotation so that a
-        # second warm start from that equilibrium needs no refactorisation: (result,
-        # factor, axial springs), and the result whose factor is to be kept next
-        self._kept = None
-        self._protect = None
 
     # ------------------------------------------------------- energy and derivatives
-    def _evaluate(self, x, a, f_const, want_hess=False, project=False):
-        """Total energy and gradient (n, 3); with want_hess also the Hessian values in
-        self._data. Returns (inf, None) for an inverted state."""
-        if project:
-            return self._evaluate_projected(x, a, f_const)
+    # The solver's settings that a stage may change (the tendon stiffness k of a soft
+    # start) are arguments here, not attributes rewritten around a call.
+    def _evaluate(self, x, a, f_const, k):
+        """Total energy and gradient (n, 3) with tendon stiffness k. Returns (inf, None)
+        for an inverted state."""
         grad = np.zeros((self.n_nodes, 3))
         E = fem.element_forces(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam, grad)
         if not np.isfinite(E):
             return np.inf, None
-        E += self._tendons_pins_loads(x, a, f_const, grad, want_hess)
-        if want_hess:
-            self._assemble_hessian(x)
+        E += self._tendons_pins_loads(x, a, f_const, grad, False, k)[0]
         return E, grad
+
+    def _evaluate_hessian(self, x, a, f_const, k, project=False):
+        """As :meth:`_evaluate`, and the Hessian values into self._data (with ``project``,
+        element stress derivatives projected to PSD). Returns (E, gradient, axial):
+        ``axial`` the taut-tendon mask the tendon blocks were assembled with, which a
+        factor of these values is made with (FactorCache.factorize); (inf, None, None)
+        for an inverted state."""
+        if project:
+            return self._evaluate_projected(x, a, f_const, k)
+        grad = np.zeros((self.n_nodes, 3))
+        E = fem.element_forces(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam, grad)
+        if not np.isfinite(E):
+            return np.inf, None, None
+        Et, axial = self._tendons_pins_loads(x, a, f_const, grad, True, k)
+        self._assemble_hessian(x)
+        return E + Et, grad, axial
 
     def _assemble_hessian(self, x):
         """Exact Hessian values into self._data (the tendon blocks must be current:
@@ -422,8 +537,8 @@ class Simulator:
                                    self._lam, self._elem_slots, self._data)
         fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
 
-    def _evaluate_projected(self, x, a, f_const):
-        """As _evaluate(want_hess=True), with element stress derivatives projected to
+    def _evaluate_projected(self, x, a, f_const, k):
+        """As _evaluate_hessian, with element stress derivatives projected to
         positive semi-definite (the serial reference kernel)."""
         grad = np.zeros((self.n_nodes, 3))
         self._data[:] = self._base_data
@@ -431,32 +546,32 @@ class Simulator:
                                          self._lam, grad, self._data, self._elem_slots,
                                          True, True)
         if not np.isfinite(E):
-            return np.inf, None
-        E += self._tendons_pins_loads(x, a, f_const, grad, True)
+            return np.inf, None, None
+        Et, axial = self._tendons_pins_loads(x, a, f_const, grad, True, k)
         fem.scatter_add(self._tendon_hess, self._tendon_slots, self._data)
-        return E, grad
+        return E + Et, grad, axial
 
-    def _tendons_pins_loads(self, x, a, f_const, grad, want_hess):
-        """Tendon, pin and load energies; their gradients are added into grad."""
-        Et, lengths = self._tendon_terms(x, self.contraction_levels(a), grad, want_hess)
-        if want_hess:
-            self._data_axial = self._axial_springs(lengths, a)
-        return Et + fem.pins_and_loads(x, self.rest, self._pins, self.pin_stiffness, f_const, grad)
+    def _tendons_pins_loads(self, x, a, f_const, grad, want_hess, k):
+        """Tendon, pin and load energies; their gradients are added into grad. Returns
+        (energy, taut-tendon mask of the tendon blocks written, None without want_hess)."""
+        Et, lengths = self._tendon_terms(x, self.contraction_levels(a), grad, want_hess, k)
+        axial = self._axial_springs(lengths, a, k) if want_hess else None
+        return Et + fem.pins_and_loads(x, self.rest, self._pins, self.pin_stiffness, f_const, grad), axial
 
-    def _tendon_terms(self, x, contractions, grad, want_hess):
+    def _tendon_terms(self, x, contractions, grad, want_hess, k):
         """Tendon energy and lengths at x; adds the tendon forces into grad (and with
         want_hess writes the tendon blocks into self._tendon_hess)."""
         e = self._embedding
         return fem.embedded_tendon_terms(x, e.point_ptr, e.w_ptr, e.nodes, e.weights, self._w_local,
                                          e.offsets, self._union_ptr, self._union_nodes, self.rest_lengths,
-                                         contractions, self.tendon_stiffness, grad, self._tendon_hess,
+                                         contractions, k, grad, self._tendon_hess,
                                          want_hess, self.max_tension)
 
-    def _energy(self, x, a, f_const):
+    def _energy(self, x, a, f_const, k):
         E = fem.elastic_energy(x, self._tets, self._Dm_inv, self._vol, self._mu, self._lam)
         if not np.isfinite(E):
             return np.inf
-        return E + self._tendons_pins_loads(x, a, f_const, np.zeros_like(x), False)
+        return E + self._tendons_pins_loads(x, a, f_const, np.zeros_like(x), False, k)[0]
 
     def _loads(self, forces):
         if forces is None:
@@ -466,12 +581,12 @@ class Simulator:
     def energy(self, x, activations, forces=None) -> float:
         """Total energy E(x) in J (inf if an element is inverted)."""
         a, f, x = self._check_activations(activations), self._check_forces(forces), self._check_x(x)
-        return float(self._energy(x, a, self._loads(f)))
+        return float(self._energy(x, a, self._loads(f), self.tendon_stiffness))
 
     def gradient(self, x, activations, forces=None) -> np.ndarray:
         """dE/dx (n_nodes, 3) in N: minus the net force on each node."""
         a, f, x = self._check_activations(activations), self._check_forces(forces), self._check_x(x)
-        E, g = self._evaluate(x, a, self._loads(f))
+        E, g = self._evaluate(x, a, self._loads(f), self.tendon_stiffness)
         if g is None:
             raise ValueError("x inverts at least one element (J <= 0); the energy is undefined there")
         return g
@@ -479,7 +594,7 @@ class Simulator:
     def hessian(self, x, activations, project=False) -> sp.csc_matrix:
         """Full symmetric Hessian d2E/dx2 (3n, 3n) in N/m, dofs ordered x0, y0, z0, x1, ..."""
         a, x = self._check_activations(activations), self._check_x(x)
-        E, g = self._evaluate(x, a, self._gravity_force, want_hess=True, project=project)
+        E, g, _ = self._evaluate_hessian(x, a, self._gravity_force, self.tendon_stiffness, project=project)
         if g is None:
             raise ValueError("x inverts at least one element (J <= 0); the Hessian is undefined there")
         U = self._pattern.matrix(self._data.copy())
@@ -489,7 +604,8 @@ class Simulator:
         """Current length l(x) of each tendon (m), as the energy sees it (segments
         shorter than fem.SEGMENT_SMOOTHING = 1 um are smoothed)."""
         x = self._check_x(x)
-        _, lengths = self._tendon_terms(x, np.zeros(self.hand.n_tendons), np.zeros_like(x), False)
+        _, lengths = self._tendon_terms(x, np.zeros(self.hand.n_tendons), np.zeros_like(x), False,
+                                        self.tendon_stiffness)
         return lengths
 
     def tendon_tensions(self, x, activations) -> np.ndarray:
@@ -523,7 +639,7 @@ class Simulator:
     # ------------------------------------------------------------------ solving
     def solve(self, activations, x0=None, forces=None, *, strict: bool | None = None,
               max_iter: int | None = None, continuation: bool = True,
-              soft_start_force: float | None = None) -> SolveResult:
+              soft_start_force: float | None = None, reuse_factor: bool | None = None) -> SolveResult:
         """Static equilibrium for normalised tendon activations in [0, 1].
 
         Parameters
@@ -545,6 +661,9 @@ class Simulator:
         soft_start_force : this solve's threshold (N) for the soft start described
             below (default: the simulator's :attr:`soft_start_force`; ``math.inf``: never
             soften).
+        reuse_factor : begin with the factorisation held from earlier solves (default:
+            for a warm start ``x0``, as below); False factors afresh at the start, e.g. for
+            node positions guessed far from the equilibrium the last solve left.
 
         Newton's method with the exact Hessian and a backtracking Armijo line search
         on the energy that also rejects element inversion (J <= 0). Where the exact
@@ -584,21 +703,27 @@ class Simulator:
         elif isinstance(soft_start_force, bool) or not (isinstance(soft_start_force, (int, float))
                                                           and soft_start_force > 0):
             raise ValueError(f"soft_start_force must be a force > 0 (N), got {soft_start_force!r}")
+        if reuse_factor is not None and not isinstance(reuse_factor, (bool, np.bool_)):
+            raise TypeError(f"reuse_factor must be True, False or None, got {reuse_factor!r}")
+        factors = self._factors
+        if reuse_factor is False:
+            factors.invalidate()
         start_a = np.zeros_like(a)
         start_f = None
         if isinstance(x0, SolveResult):
             start_a, start_f = x0.activations, x0.forces
             x_start = x0.x
-            if x0 is not self._factor_owner and x0.converged and not self._restore_kept(x0):
+            if (reuse_factor is not False and x0 is not factors.owner and x0.converged
+                    and not factors.restore(x0)):
                 self._factor_at(x0)
         elif x0 is None:
             x_start = self.rest
             # a cold start owes nothing to earlier solves (reproducible in any order)
-            self._factor_valid, self._tau = False, 1e-4
+            factors.valid, self._tau = False, 1e-4
         else:
             x_start = x0
         x_start = self._check_x(x_start, "x0")
-        if not np.isfinite(self._energy(x_start, a, self._loads(f))):
+        if not np.isfinite(self._energy(x_start, a, self._loads(f), self.tendon_stiffness)):
             raise ValueError("x0 inverts at least one element (J <= 0); start from a valid state")
         loads = self._loads(f)
         warm = isinstance(x0, SolveResult) and x0.converged
@@ -617,7 +742,7 @@ class Simulator:
         if continuation and not stats["converged"]:
             x, stats, stages = self._continue(x_start, start_a, self._loads(start_f), a, loads, max_iter, stats)
         res = self._result(x, a, f, stats, stages, time.perf_counter() - t0)
-        self._factor_owner = res if res.converged and self._factor_valid else None
+        factors.owner = res if res.converged and factors.valid else None
         if strict and not res.converged:
             raise SolverError(f"equilibrium solve did not converge: {res.message} "
                               f"(residual {res.residual:.3e} N > force_tol {self.force_tol:.1e} N "
@@ -645,6 +770,7 @@ class Simulator:
             return x, None
         stretch = self.tendon_lengths(x) - self.contracted_lengths(a)
         k_full = self.tendon_stiffness
+        tol = max(SOFT_STAGE_TOL, self.force_tol)
         pull = k_full * max(float(stretch.max()), 0.0)
         ks = [k_full]
         while pull * ks[0] / k_full > threshold and len(ks) <= 4:
@@ -652,25 +778,21 @@ class Simulator:
         if len(ks) == 1:
             return x, None
         work = {"iterations": 0, "factorizations": 0, "stages": 0}
-        tol = self.force_tol
         try:
             for k in ks[:-1]:
-                self.tendon_stiffness, self.force_tol = k, max(SOFT_STAGE_TOL, tol)
-                self._factor_valid = False
-                x_stage, st = self._newton(x, a, loads, max_iter, allow_reuse=False)
+                self._factors.invalidate()
+                x_stage, st = self._newton(x, a, loads, max_iter, allow_reuse=False, stiffness=k, tol=tol)
                 work["iterations"] += st["iterations"]
                 work["factorizations"] += st["factorizations"]
                 if not st["converged"]:
                     # its last iterate, if better in the full problem, still saves work
-                    self.tendon_stiffness = k_full
-                    if self._energy(x_stage, a, loads) < self._energy(x, a, loads):
+                    if self._energy(x_stage, a, loads, k_full) < self._energy(x, a, loads, k_full):
                         x, work["stopped_short"] = x_stage, True
                     break
                 x = x_stage
                 work["stages"] += 1
         finally:
-            self.tendon_stiffness, self.force_tol = k_full, tol
-            self._factor_valid = False     # the factor held is of the softer tendons
+            self._factors.invalidate()     # the factor held is of the softer tendons
         return x, work
 
     def _continue(self, x_start, start_a, start_loads, a, loads, max_iter, stats):
@@ -683,7 +805,7 @@ class Simulator:
         step of 1/MAX_STAGES. Returns (x, stats, stages)."""
         total = dict(stats)
         xs, t, dt, stages, tries = x_start.copy(), 0.0, 0.5, 0, 1
-        self._factor_valid = False
+        self._factors.invalidate()
         while t < 1.0 and dt >= 1.0 / MAX_STAGES:
             tries += 1
             t_next = min(1.0, t + dt)
@@ -712,31 +834,17 @@ class Simulator:
         this first, so that its first step is the exact implicit-function predictor.
         Measured on the four-finger hand, warm starts 0.16 away in activation space:
         37 ms per solve with the start's own factor, 52 ms with a neighbour's (the
-        priming costs ~3 ms of that)."""
-        E, g = self._evaluate(res.x, res.activations, self._loads(res.forces), want_hess=True)
-        self._memory = None
-        if g is None or not self._try_factorize():
-            self._factor_valid, self._factor_owner = False, None
+        priming costs ~3 ms of that). A fitting loop (simulation-refined IK, posing)
+        that starts several trial solves from one equilibrium gets its exact factor back
+        without this (FactorCache.restore)."""
+        factors = self._factors
+        E, g, axial = self._evaluate_hessian(res.x, res.activations, self._loads(res.forces),
+                                             self.tendon_stiffness)
+        factors.memory = None
+        if g is None or not factors.factorize(self._data, axial):
+            factors.valid, factors.owner = False, None
             return False
-        self._factor_owner = self._protect = res
-        return True
-
-    def _restore_kept(self, res: SolveResult) -> bool:
-        """Make the kept exact factor at ``res`` the current one, if there is one: what
-        :meth:`_factor_at` would make, without the refactorisation. A fitting loop
-        (simulation-refined IK, posing) starts several trial solves from the same
-        equilibrium, one after another when a trial is rejected."""
-        if self._protect is res and self._factor_valid:
-            # no factorisation since the one at res: it is still the current factor
-            self._factor_owner, self._memory = res, None
-            return True
-        if self._kept is None or self._kept[0] is not res:
-            return False
-        _owner, factor, axial = self._kept
-        self._kept, self._storage = None, self._factor
-        self._factor, self._factor_axial = factor, axial
-        self._factor_valid, self._memory = True, None
-        self._factor_owner = self._protect = res
+        factors.mark_exact(res)
         return True
 
     def _result(self, x, a, f, stats, stages, seconds):
@@ -752,8 +860,10 @@ class Simulator:
             continuation_stages=stages, seconds=seconds,
             fingertip_names=self.hand.fingertip_names)
 
-    def _newton(self, x, a, loads, max_iter, allow_reuse):
-        """Newton iterations from x; returns (x, stats).
+    def _newton(self, x, a, loads, max_iter, allow_reuse, *, stiffness=None, tol=None):
+        """Newton iterations from x; returns (x, stats). ``stiffness`` (N/m) and ``tol``
+        (N) are this run's tendon stiffness and convergence threshold (default: the
+        simulator's; a soft start's stages soften both).
 
         Each Newton step factors the exact Hessian. While steps shrink the residual
         fast, the next ones reuse that factor instead: quasi-Newton (L-BFGS) steps
@@ -763,18 +873,25 @@ class Simulator:
         factor left by the previous solve: for a small change of the activations the
         first step is then the implicit-function predictor.
         """
+        k = self.tendon_stiffness if stiffness is None else stiffness
+        tol = self.force_tol if tol is None else tol
+        factors = self._factors
         x = x.copy()
-        reuse = allow_reuse and self._factor_valid
-        E, g = self._evaluate(x, a, loads, want_hess=not reuse)
+        reuse = allow_reuse and factors.valid
+        if reuse:
+            E, g = self._evaluate(x, a, loads, k)
+            axial = None
+        else:
+            E, g, axial = self._evaluate_hessian(x, a, loads, k)
         have_hess = not reuse
         res = max_nodal(g)
-        stats = {"iterations": 0, "factorizations": 0, "converged": res <= self.force_tol,
+        stats = {"iterations": 0, "factorizations": 0, "converged": res <= tol,
                  "energy": E, "residual": res, "message": "converged", "projected": 0,
                  "regularized": 0, "stale_steps": 0}
         # curvature pairs belong to the current factor; they stay valid across warm starts
-        if self._memory is None or self._memory.size != self.lbfgs_memory or not reuse:
-            self._memory = _CurvaturePairs(self.lbfgs_memory)
-        memory = self._memory
+        if factors.memory is None or factors.memory.size != self.lbfgs_memory or not reuse:
+            factors.memory = _CurvaturePairs(self.lbfgs_memory)
+        memory = factors.memory
         stale_used = False
         quasi_run = 0
         it = 0
@@ -782,31 +899,31 @@ class Simulator:
             it += 1
             quasi = reuse
             if reuse:
-                p = self._held_step(x, a, g, memory)
+                p = self._held_step(x, a, g, memory, k)
             else:
                 if not have_hess:
-                    self._tendons_pins_loads(x, a, loads, np.zeros_like(x), True)
+                    axial = self._tendons_pins_loads(x, a, loads, np.zeros_like(x), True, k)[1]
                     self._assemble_hessian(x)
                     have_hess = True
                 stats["factorizations"] += 1
-                if self._try_factorize():
+                if factors.factorize(self._data, axial):
                     memory.clear()
                     stale_used = False
-                    p = -self._factor.solve(g.ravel())
-                elif self._factor_valid and not stale_used and self.stale_fallback:
+                    p = -factors.current.solve(g.ravel())
+                elif factors.valid and not stale_used and self.stale_fallback:
                     # exact Hessian indefinite here: the last positive definite factor
                     # (with its curvature pairs) still gives a descent direction
-                    p = self._held_step(x, a, g, memory)
+                    p = self._held_step(x, a, g, memory, k)
                     stale_used = quasi = True
                     stats["stale_steps"] += 1
                 else:
                     memory.clear()
-                    p = self._regularized_step(x, a, loads, g, stats)
+                    p = self._regularized_step(x, a, loads, g, stats, axial, k)
                     if p is None:
-                        self._factor_valid = False
+                        factors.valid = False
                         stats["message"] = "Hessian not positive definite even after projection"
                         break
-            x_new, E_new, g_new, alpha = self._line_search(x, E, g, p.reshape(-1, 3), a, loads, res)
+            x_new, E_new, g_new, alpha = self._line_search(x, E, g, p.reshape(-1, 3), a, loads, res, k)
             if x_new is None:
                 if quasi:           # the stale factor gave no progress: refactor
                     reuse = False
@@ -822,23 +939,25 @@ class Simulator:
                 and quasi_run < self.max_quasi_steps
             have_hess = False
             x, E, g, res = x_new, E_new, g_new, res_new
-            stats["converged"] = res <= self.force_tol
+            stats["converged"] = res <= tol
         else:
             if not stats["converged"]:
                 stats["message"] = f"no convergence in {max_iter} Newton iterations"
         stats.update(iterations=it, energy=E, residual=res)
         if not stats["converged"]:
-            self._factor_valid = False
+            factors.valid = False
         return x, stats
 
-    def _regularized_step(self, x, a, loads, g, stats):
+    def _regularized_step(self, x, a, loads, g, stats, axial, k):
         """Descent step where the exact Hessian is not positive definite.
 
         First H + tau diag(H) with tau growing tenfold from the last value that
         worked (Levenberg-Marquardt style, keeps most of the curvature); as a last
         resort the per-element projection of dP/dF (fem._project_element). The
-        shifted data are left in self._data so the factor matches them.
+        shifted data are left in self._data so the factor matches them; ``axial`` is
+        the taut-tendon mask of the exact Hessian in self._data.
         """
+        factors = self._factors
         exact = self._data.copy()
         diag = exact[self._pattern.diag_slots]
         tau = self._tau
@@ -846,26 +965,26 @@ class Simulator:
             self._data[:] = exact
             self._data[self._pattern.diag_slots] += tau * np.abs(diag)
             stats["factorizations"] += 1
-            if self._try_factorize():
+            if factors.factorize(self._data, axial):
                 stats["regularized"] += 1
                 self._tau = max(tau / 3.0, 1e-6)
-                return -self._factor.solve(g.ravel())
+                return -factors.current.solve(g.ravel())
             tau *= 10.0
-        self._evaluate(x, a, loads, want_hess=True, project=True)
+        axial = self._evaluate_hessian(x, a, loads, k, project=True)[2]
         stats["factorizations"] += 1
         stats["projected"] += 1
-        if not self._try_factorize():
+        if not factors.factorize(self._data, axial):
             return None
-        return -self._factor.solve(g.ravel())
+        return -factors.current.solve(g.ravel())
 
-    def _axial_springs(self, lengths, a) -> np.ndarray:
+    def _axial_springs(self, lengths, a, k) -> np.ndarray:
         """Which tendons add their axial stiffness k dl/dx dl/dx^T to the Hessian: the
         taut ones below their force limit. These are also the ones whose force depends on
         their activation (the sensitivities' right-hand sides)."""
         stretch = lengths - self.contracted_lengths(a)
-        return (stretch > 0) & (self.tendon_stiffness * stretch < self.max_tension)
+        return (stretch > 0) & (k * stretch < self.max_tension)
 
-    def _held_step(self, x, a, g, memory):
+    def _held_step(self, x, a, g, memory, k):
         """A quasi-Newton step on the held factor, aware of tendons that switched since
         it was factored.
 
@@ -877,31 +996,32 @@ class Simulator:
         axial spring k dl/dx dl/dx^T on or off in the factor by Sherman-Morrison-Woodbury
         (one back-substitution each). The line search then judges the step on the true
         energy; a step that is not downhill there falls back to the plain one."""
-        lengths = self._tendon_terms(x, self.contraction_levels(a), np.zeros_like(x), False)[1]
+        lengths = self._tendon_terms(x, self.contraction_levels(a), np.zeros_like(x), False, k)[1]
         stretch = lengths - self.contracted_lengths(a)
-        now = self._axial_springs(lengths, a)
-        held = self._factor_axial
+        now = self._axial_springs(lengths, a, k)
+        held = self._factors.axial
         g_lin = g.ravel()
         caught = np.nonzero(held & (stretch <= 0))[0]          # released, will catch again
         if caught.size:
             g_lin = g_lin.copy()
             for t in caught:
-                g_lin += self.tendon_stiffness * stretch[t] * self._length_gradient(x, t).ravel()
+                g_lin += k * stretch[t] * self._length_gradient(x, t).ravel()
         switched = np.nonzero((now != held) & (stretch > 0))[0]
-        solve = self._factor.solve
+        solve = self._factors.current.solve
         if switched.size:
-            solve = self._woodbury(x, switched, np.where(now[switched], 1.0, -1.0)) or solve
+            solve = self._woodbury(x, switched, np.where(now[switched], 1.0, -1.0), k) or solve
         p = -memory.apply(g_lin, solve)
         if caught.size and float(g.ravel() @ p) >= 0:
             p = -memory.apply(g.ravel(), solve)
         return p
 
-    def _woodbury(self, x, tendons, signs):
+    def _woodbury(self, x, tendons, signs, k):
         """Solve with the held factor plus signs[j] k dl_j dl_j^T for the given tendons,
         or None if that matrix is not positive definite."""
         U = np.column_stack([self._length_gradient(x, t).ravel() for t in tendons])
-        c = signs * self.tendon_stiffness
-        Z = self._factor.solve(U)
+        c = signs * k
+        factor = self._factors.current
+        Z = factor.solve(U)
         S = np.diag(1.0 / c) + U.T @ Z
         # positive definite iff S has as many negative eigenvalues as c has negative
         # entries (Haynsworth inertia additivity)
@@ -909,7 +1029,7 @@ class Simulator:
             return None
 
         def solve(b):
-            y = self._factor.solve(b)
+            y = factor.solve(b)
             return y - Z @ np.linalg.solve(S, U.T @ y)
         return solve
 
@@ -929,26 +1049,7 @@ class Simulator:
         np.add.at(out, e.nodes[lo:hi], e.weights[lo:hi, None] * dly[point_of])
         return out
 
-    def _try_factorize(self) -> bool:
-        """Factor self._data into the spare factor; on success it becomes the current
-        one. On failure (not positive definite) the current factor is untouched."""
-        if not self._spare.factorize(self._data):
-            return False
-        if self._protect is not None and self._factor_valid:
-            # the current factor is the exact one at an equilibrium: keep it aside
-            if self._storage is None:       # the factor kept before is overwritten
-                self._storage = (self._kept[1] if self._kept is not None
-                                 else _FACTORS[self.linear_solver](self._pattern))
-            self._kept = (self._protect, self._factor, self._factor_axial)
-            self._factor, self._spare, self._storage = self._spare, self._storage, None
-        else:
-            self._factor, self._spare = self._spare, self._factor
-        self._protect = None
-        self._factor_axial = self._data_axial
-        self._factor_valid = True
-        return True
-
-    def _line_search(self, x, E, g, p, a, loads, res, c=1e-4, min_alpha=1e-10):
+    def _line_search(self, x, E, g, p, a, loads, res, k, c=1e-4, min_alpha=1e-10):
         """Backtracking Armijo line search on the energy; an inverted state (J <= 0)
         counts as +inf. Returns (x, E, gradient, alpha), or Nones if no step works.
 
@@ -962,11 +1063,11 @@ class Simulator:
         roundoff = 1e-12 * (abs(E) + 1e-12)
         while alpha >= min_alpha:
             x_new = x + alpha * p
-            E_new, g_new = self._evaluate(x_new, a, loads)
+            E_new, g_new = self._evaluate(x_new, a, loads, k)
             if g_new is not None:
                 if E_new <= E + c * alpha * slope:
                     if self.line_refine:
-                        better = self._refine_step(x, E, slope, p, alpha, E_new, g_new, a, loads)
+                        better = self._refine_step(x, E, slope, p, alpha, E_new, g_new, a, loads, k)
                         if better is not None:
                             return better
                     return x_new, E_new, g_new, alpha
@@ -977,7 +1078,7 @@ class Simulator:
             alpha *= 0.5
         return None, None, None, 0.0
 
-    def _refine_step(self, x, E0, d0, p, a1, E1, g1, a, loads):
+    def _refine_step(self, x, E0, d0, p, a1, E1, g1, a, loads, k):
         d1 = float(np.einsum("ij,ij->", g1, p))
         t1 = d0 + d1 - 3.0 * (E1 - E0) / a1
         disc = t1 * t1 - d0 * d1
@@ -994,7 +1095,7 @@ class Simulator:
         else:
             return None
         x_c = x + ac * p
-        E_c, g_c = self._evaluate(x_c, a, loads)
+        E_c, g_c = self._evaluate(x_c, a, loads, k)
         if g_c is not None and E_c < E1:
             return x_c, E_c, g_c, ac
         return None
@@ -1043,7 +1144,7 @@ class Simulator:
             node_jacobian = self.node_jacobian(res)
         N = self._check_node_jacobian(node_jacobian)
         G = np.zeros((self.hand.n_tendons, self.hand.n_tendons))
-        for t in np.nonzero(self._axial_springs(res.tendon_lengths, res.activations))[0]:
+        for t in np.nonzero(self._axial_springs(res.tendon_lengths, res.activations, self.tendon_stiffness))[0]:
             G[t] = self.tendon_stiffness * (self._length_gradient(res.x, t).ravel() @ N)
             G[t, t] += self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]
         return G
@@ -1055,13 +1156,14 @@ class Simulator:
                              f"{self.hand.n_tendons}) array, got shape {N.shape}")
         return N
 
-    def node_jacobian(self, res: SolveResult) -> np.ndarray:
+    def node_jacobian(self, res: SolveResult, factor: EquilibriumFactor | None = None) -> np.ndarray:
         """d(node positions)/d(activations) at an equilibrium, (3 n_nodes, n_tendons) in m.
 
         Implicit function theorem: at equilibrium g(x, a) = 0, so
         H dx/da = -dg/da with dg/da_t = k_t l0_t dl_t/dx for a taut tendon (zero for
-        a slack one), times d alpha_c / d a = max_contraction_t. One factorisation of H,
-        one solve per tendon.
+        a slack one), times d alpha_c / d a = max_contraction_t. One factorisation of H
+        (:meth:`factor_at`; pass ``factor``, its result at ``res``, to solve further
+        right-hand sides with the same one), one solve per tendon.
 
         Example
         -------
@@ -1070,20 +1172,48 @@ class Simulator:
         >>> sim.node_jacobian(sim.solve(np.full(10, 0.2))).shape
         (3003, 10)
         """
+        if factor is None:
+            factor = self.factor_at(res)
+        elif not isinstance(factor, EquilibriumFactor) or factor.result is not res:
+            raise ValueError("factor must be this simulator's factor_at(res) for this res")
+        x, a = res.x, res.activations
+        rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
+        for t in np.nonzero(self._axial_springs(self.tendon_lengths(x), a, self.tendon_stiffness))[0]:
+            col = self._length_gradient(x, t)
+            rhs[:, t] = -(self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]) * col.ravel()
+        return factor.solve(rhs) if rhs.shape[1] else rhs
+
+    def factor_at(self, res: SolveResult) -> EquilibriumFactor:
+        """The Hessian H at the equilibrium ``res``, factorised: ``.solve(rhs)`` gives y with
+        H y = rhs, the implicit-function sensitivities dx/dtheta = H^-1 (-dg/dtheta) of any
+        parameter theta (the activations: :meth:`node_jacobian`; the material, the tendons'
+        slack or their routes: foamlab.validation.identify). Always a fresh factorisation
+        at res with the simulator's current settings; it also primes the next warm start
+        from ``res``. It serves until the simulator next refactors (a solve, another
+        factor_at), then refuses. Raises ValueError for a result that is no converged
+        equilibrium, SolverError where H is not positive definite there.
+
+        Example
+        -------
+        >>> import foamlab, numpy as np
+        >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
+        >>> res = sim.solve(np.full(10, 0.2))
+        >>> H = sim.factor_at(res)
+        >>> dg = sim.gradient(res.x, res.activations, forces={"finger1": (0.0, 0.0, -0.1)}) - \
+        ...     sim.gradient(res.x, res.activations)
+        >>> dx = -H.solve(dg.ravel()).reshape(-1, 3)       # the foam's response to 0.1 N
+        >>> bool(dx[sim.hand.fingertips["finger1"], 2].mean() < 0)
+        True
+        """
         if not isinstance(res, SolveResult):
             raise ValueError("the Jacobians need a SolveResult from Simulator.solve")
         if not res.converged:
             raise ValueError("the Jacobians need a converged equilibrium "
                              f"(this result: {res.message})")
-        x, a = res.x, res.activations
         if not self._factor_at(res):
             raise SolverError("the Hessian at this equilibrium is not positive definite "
                               "(an unstable equilibrium); no sensitivities there")
-        rhs = np.zeros((3 * self.n_nodes, self.hand.n_tendons))
-        for t in np.nonzero(self._axial_springs(self.tendon_lengths(x), a))[0]:
-            col = self._length_gradient(x, t)
-            rhs[:, t] = -(self.tendon_stiffness * self.rest_lengths[t] * self.max_contraction[t]) * col.ravel()
-        return self._factor.solve(rhs) if rhs.shape[1] else rhs
+        return EquilibriumFactor(self._factors, res)
 
     # ------------------------------------------------------------ input checks
     def _check_activations(self, activations) -> np.ndarray:
@@ -1211,6 +1341,15 @@ SOFT_STAGE_TOL = 1e-2
 
 def max_nodal(g) -> float:
     return float(fem.max_nodal_norm(g)) if g.size else 0.0
+
+
+def _number(value, what) -> float:
+    if isinstance(value, bool):
+        raise TypeError(f"{what} must be a number, got {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise TypeError(f"{what} must be a number, got {value!r}") from None
 
 
 def _positive(value, name, unit) -> float:

@@ -318,16 +318,11 @@ def _slide_on_surface(hand: Hand, d: np.ndarray) -> np.ndarray:
 def _set_effective(sim: Simulator, a, e):
     """Make ``sim`` contract tendon t to l_c = l_0 (1 - e_t) at activations ``a``.
 
-    The simulator contracts to rest_length (1 - a max_contraction); writing
-    rest_length = l_0 (1 + o) and max_contraction = m / (1 + o) with o = a m - e gives
-    l_c = l_0 (1 + o) - a m l_0 = l_0 (1 - e), and keeps d l_c / d a = -l_0 m, so
-    ``sim.node_jacobian`` still differentiates by the commanded activation. (A simulator
-    option for contraction offsets would replace this.)"""
-    l0 = sim.hand.tendon_rest_lengths
-    m = sim.hand.max_contraction
-    o = a * m - e
-    sim.rest_lengths = l0 * (1.0 + o)
-    sim.max_contraction = m / (1.0 + o)
+    With tendon slack o the simulator contracts to l_0 (1 + o - a m)
+    (:meth:`Simulator.set_tendon_slack`); o = a m - e gives l_c = l_0 (1 - e), and keeps
+    d l_c / d a = -l_0 m, so ``sim.node_jacobian`` still differentiates by the commanded
+    activation."""
+    sim.set_tendon_slack(a * sim.hand.max_contraction - e)
 
 
 class HandModel:
@@ -498,9 +493,8 @@ class HandModel:
             starts = [x for x in (self._predict(s, params), self._last[s], prev) if x is not None] + [None]
             for x0 in starts:
                 try:
-                    if isinstance(x0, np.ndarray):
-                        sim._factor_valid = False      # a guess, not an equilibrium: factor it afresh
-                        res = sim.solve(self.activations[s], x0=x0, continuation=False)
+                    if isinstance(x0, np.ndarray):      # a guess, not an equilibrium: factor it afresh
+                        res = sim.solve(self.activations[s], x0=x0, continuation=False, reuse_factor=False)
                     else:
                         res = sim.solve(self.activations[s], x0=x0)
                 except ValueError:                     # x0 inverts an element here: try the next
@@ -609,7 +603,8 @@ class HandModel:
             first[id(res)] = s
             a = self.activations[s]
             _set_effective(sim, a, e[s])
-            dx_de = sim.node_jacobian(res) / m               # (3n, n_t); the factor is now at res
+            H = sim.factor_at(res)                           # the Hessian at res, factorised
+            dx_de = sim.node_jacobian(res, factor=H) / m     # (3n, n_t)
             g0 = sim.gradient(res.x, a).ravel()              # ~0: the equilibrium's residual
             cols = []
             for g in groups:
@@ -622,7 +617,7 @@ class HandModel:
                 else:
                     cols.append(("g", self._dg(twins[g], res.x, a, e[s], g0)))
             G = [c for kind, c in cols if kind == "g"]
-            solved = iter(-sim._factor.solve(np.column_stack(G)).T) if G else iter(())
+            solved = iter(-H.solve(np.column_stack(G)).T) if G else iter(())
             unique.append((s, res.x, np.column_stack([c if kind == "x" else next(solved) for kind, c in cols])))
         full = np.zeros((len(self.stations), self.hand.n_fingers, V, 3, sum(sizes.values())))
         for k in range(0, len(unique), 16):                  # the fingertips' derivatives, in batches

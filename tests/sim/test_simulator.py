@@ -239,18 +239,15 @@ def test_a_warm_start_from_an_equilibrium_is_never_softened(four_finger_sim):
     assert small.converged and "soft" not in small.message
 
 
-def _counting_factorisations(sim):
-    calls = []
-    factorize = sim._try_factorize
-    sim._try_factorize = lambda: calls.append(1) or factorize()
-    return calls
+def _factorisations(sim):
+    """Every successful factorisation the simulator has made (priming included)."""
+    return sim._factors.factorizations
 
 
 def test_a_second_warm_start_from_the_same_equilibrium_reuses_its_exact_factor(four_finger_sim):
     """As a fitting loop does after a rejected trial: the exact factor at the start is
     kept aside, not refactorised, and the answer is the same bit for bit."""
     sim, twin = four_finger_sim.copy(), four_finger_sim.copy()
-    calls, twin_calls = _counting_factorisations(sim), _counting_factorisations(twin)
     answers = []
     for s in (sim, twin):
         start = s.solve(np.full(10, 0.3))
@@ -259,9 +256,9 @@ def test_a_second_warm_start_from_the_same_equilibrium_reuses_its_exact_factor(f
         assert first.converged and first.factorizations >= 1
         if s is twin:
             twin.forget()                                    # twin: no kept factor to reuse
-        before = len(calls if s is sim else twin_calls)
+        before = _factorisations(s)
         second = s.solve(np.full(10, 0.45), x0=start)        # the next trial from start
-        answers.append((second, len(calls if s is sim else twin_calls) - before))
+        answers.append((second, _factorisations(s) - before))
     (kept, n_kept), (fresh, n_fresh) = answers
     assert kept.converged and n_kept == n_fresh - 1          # one factorisation saved
     np.testing.assert_array_equal(kept.x, fresh.x)
@@ -610,3 +607,129 @@ def test_a_pickled_simulator_is_a_fresh_copy_with_the_same_settings(finger):
     assert np.array_equal(twin.max_tension, sim.max_tension)
     assert np.array_equal(twin.solve(a).x, sim.solve(a).x)          # a cold solve: the same bits
     assert np.array_equal(sim.solve(a).x, before.x)
+
+
+# ------------------------------------------------- the simulator's public seams
+def _patched_routing(hand):
+    from foamlab.model.routing import DEFAULT_PATCH_RADIUS, Routing
+    r = Routing.from_hand(hand)
+    for name in r.names:
+        r.set_tendon(name, patch_radius=DEFAULT_PATCH_RADIUS)
+    return r
+
+
+def test_a_routing_edit_through_with_hand_answers_as_a_fresh_simulator(four_finger):
+    """The studio's fast path (with_hand on the old simulator, then its copy) against a
+    simulator built from scratch from the same design (a routing read back from its
+    dict: no cache shared), bit for bit."""
+    from foamlab.model.routing import Routing
+    routing = _patched_routing(four_finger)
+    sim = Simulator(four_finger.with_routing(routing))
+    name = routing.names[0]
+    routing.move_via(name, 2, routing.positions(name)[2] + [0.0, 0.0, 0.003])
+    fast = sim.with_hand(four_finger.with_routing(routing)).copy()
+    assert fast._mesh is sim._mesh                      # the mesh's precomputation is shared ...
+    assert fast._pattern is not sim._pattern            # ... and the moved patch is a new pattern
+    cold = Routing.from_dict(routing.to_dict(), four_finger.nodes, four_finger.faces, four_finger.tets)
+    fresh = Simulator(four_finger.with_routing(cold))
+    for attr in ("indices", "indptr", "elem_slots", "tendon_slots", "diag_slots"):
+        np.testing.assert_array_equal(getattr(fast._pattern, attr), getattr(fresh._pattern, attr))
+    a = np.linspace(0.1, 0.6, four_finger.n_tendons)
+    r_fast, r_fresh = fast.solve(a), fresh.solve(a)
+    assert r_fast.converged
+    np.testing.assert_array_equal(r_fast.x, r_fresh.x)
+    np.testing.assert_array_equal(fast.node_jacobian(r_fast), fresh.node_jacobian(r_fresh))
+    np.testing.assert_array_equal(fast.solve(a + 0.05, x0=r_fast).x, fresh.solve(a + 0.05, x0=r_fresh).x)
+
+
+def test_the_merged_pattern_is_that_of_one_sort_over_every_entry(four_finger):
+    from foamlab.sim.simulator import _block_indices
+    sim = Simulator(four_finger.with_routing(_patched_routing(four_finger)))
+    n_dof = 3 * sim.n_nodes
+    blocks = [_block_indices(sim._tets)] + [
+        _block_indices(sim._union_nodes[sim._union_ptr[t]:sim._union_ptr[t + 1]][None, :])
+        for t in range(four_finger.n_tendons)] + [(np.arange(n_dof), np.arange(n_dof))]
+    rows, cols = np.concatenate([r for r, _ in blocks]), np.concatenate([c for _, c in blocks])
+    upper = rows <= cols
+    uniq, inverse = np.unique(cols[upper] * n_dof + rows[upper], return_inverse=True)
+    slots = np.full(rows.size, -1)
+    slots[upper] = inverse.ravel()
+    n_elem, pattern = sim._tets.shape[0] * 144, sim._pattern
+    np.testing.assert_array_equal(pattern.indices, uniq % n_dof)
+    np.testing.assert_array_equal(pattern.elem_slots, slots[:n_elem])
+    np.testing.assert_array_equal(pattern.tendon_slots, slots[n_elem:n_elem + pattern.tendon_slots.size])
+    np.testing.assert_array_equal(pattern.coo_rows, rows)
+
+
+def test_with_hand_refuses_unknown_options_and_takes_the_new_hands_tendons(four_finger, finger):
+    sim = Simulator(four_finger, force_tol=1e-6, max_tension=30.0)
+    with pytest.raises(TypeError, match="unknown option"):
+        sim.with_hand(four_finger, force_tolerance=1e-6)
+    with pytest.raises(ValueError, match="foamlab.Hand"):
+        sim.with_hand("four_finger")
+    other = sim.with_hand(finger)                       # another mesh: computed afresh
+    assert other._mesh is not sim._mesh and other.force_tol == 1e-6
+    assert np.all(np.isinf(other.max_tension)) and other.hand.n_tendons == 2
+
+
+def test_tendon_slack_lengthens_each_tendon_and_keeps_the_stroke(four_finger_sim):
+    sim = four_finger_sim.copy()
+    l0, m = sim.rest_lengths.copy(), sim.max_contraction.copy()
+    a = np.full(10, 0.4)
+    slack = np.linspace(-0.05, 0.1, 10)
+    sim.set_tendon_slack(slack)
+    np.testing.assert_allclose(sim.contracted_lengths(a), l0 * (1 + slack - a * m), rtol=1e-12)
+    np.testing.assert_array_equal(sim.rest_lengths, l0 * (1.0 + slack))       # what a fit used to write
+    np.testing.assert_array_equal(sim.max_contraction, m / (1.0 + slack))
+    np.testing.assert_array_equal(sim.copy().tendon_slack, slack)              # copies keep it
+    twin = Simulator(four_finger_sim.hand, tendon_slack=slack)
+    np.testing.assert_array_equal(twin.solve(a).x, sim.solve(a).x)
+    sim.set_tendon_slack({"finger1_flexor": 0.2})
+    assert sim.tendon_slack[0] == 0.2 and not sim.tendon_slack[1:].any()
+    sim.set_tendon_slack(None)
+    np.testing.assert_array_equal(sim.rest_lengths, l0)
+    with pytest.raises(AttributeError):
+        sim.rest_lengths = l0                           # through set_tendon_slack only
+
+
+@pytest.mark.parametrize("slack, error, match", [
+    (np.zeros(3), ValueError, "one value per tendon"),
+    (np.full(10, -1.0), ValueError, "above -1"),
+    (np.full(10, np.nan), ValueError, "finite"),
+    ({"thumb": 0.1}, ValueError, "unknown tendon"),
+    ({"finger1_flexor": "a lot"}, TypeError, "must be a number"),
+    ("0.1", TypeError, "tendon_slack must be a number"),
+])
+def test_bad_tendon_slack_is_refused(four_finger_sim, slack, error, match):
+    with pytest.raises(error, match=match):
+        four_finger_sim.copy().set_tendon_slack(slack)
+
+
+def test_factor_at_serves_sensitivity_solves_until_the_next_factorisation(four_finger_sim):
+    sim = four_finger_sim.copy()
+    res = sim.solve(np.full(10, 0.3))
+    H = sim.factor_at(res)
+    N = sim.node_jacobian(res, factor=H)
+    np.testing.assert_array_equal(N, sim.copy().node_jacobian(res))
+    rhs = np.random.default_rng(0).normal(size=(3 * sim.n_nodes, 2))
+    np.testing.assert_allclose(sim.hessian(res.x, res.activations) @ H.solve(rhs), rhs, atol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        H.solve(np.ones(5))
+    with pytest.raises(ValueError, match="factor_at"):
+        sim.node_jacobian(sim.solve(np.full(10, 0.2)), factor=H)      # another result's factor
+    assert not H.current
+    with pytest.raises(ValueError, match="refactored"):
+        H.solve(rhs)
+    with pytest.raises(ValueError, match="converged"):
+        sim.factor_at(sim.solve(np.full(10, 0.9), max_iter=1, continuation=False))
+
+
+def test_reuse_factor_false_starts_as_a_new_simulator_would(four_finger_sim):
+    sim = four_finger_sim.copy()
+    first = sim.solve(np.full(10, 0.3))
+    guess = first.x + 2e-4
+    a = np.full(10, 0.35)
+    mine = sim.solve(a, x0=guess, reuse_factor=False)
+    np.testing.assert_array_equal(mine.x, sim.copy().solve(a, x0=guess).x)
+    with pytest.raises(TypeError, match="reuse_factor"):
+        sim.solve(a, reuse_factor="no")
