@@ -12,8 +12,10 @@ iteration, no reuse of anything), the median time of
 - a warm-started slider step (one tendon's activation changes by 0.1),
 
 with Newton iterations and the speed-up, plus where one Newton iteration's time goes,
-and the rate of dataset generation in this process (one worker; its warm starts get
-better as the poses it has solved get denser, so small runs understate it).
+the rate of dataset generation in this process (one worker; its warm starts get
+better as the poses it has solved get denser, so small runs understate it), and the
+design studio's edit path (:func:`studio_edit_figures`: a via point dragged over the
+skin, the new hand and the simulator ready to solve).
 """
 from __future__ import annotations
 
@@ -29,11 +31,12 @@ import scipy.sparse.linalg as spl
 from foamlab.browser import JupyterLab, LabPage, chromium_path
 from foamlab.hands import catalogue as hands
 from foamlab.ik import datasets
+from foamlab.model.routing import DEFAULT_PATCH_RADIUS, Routing
 from foamlab.sim import fem
 from foamlab.sim.simulator import Simulator, max_nodal
 from foamlab.view.scene import HandScene
 
-__all__ = ["plain_newton", "run_benchmark", "main"]
+__all__ = ["plain_newton", "run_benchmark", "studio_edit_figures", "main"]
 
 
 def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
@@ -58,7 +61,7 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
         elem = np.zeros(n_elem)
         E = fem.elastic_gradient_hessian(x, sim._tets, sim._Dm_inv, sim._vol, sim._mu, sim._lam,
                                          grad, elem, identity, True, False)
-        Et, _ = sim._tendon_terms(x, sim.contraction_levels(a), grad, True)
+        Et, _ = sim._tendon_terms(x, sim.contraction_levels(a), grad, True, sim.tendon_stiffness)
         d = x[sim._pins] - sim.rest[sim._pins]
         E += Et + 0.5 * sim.pin_stiffness * np.sum(d * d) - np.sum(loads * x)
         grad[sim._pins] += sim.pin_stiffness * d
@@ -78,7 +81,7 @@ def plain_newton(sim: Simulator, activations, x0=None, max_iter: int = 100):
         while not grad.ravel() @ p < 0:          # indefinite: shift the diagonal
             p = -spl.spsolve((H + tau * sp.diags(np.abs(H.diagonal()))).tocsc(), grad.ravel())
             tau *= 10
-        x_new, _, _, _ = sim._line_search(x, E, grad, p.reshape(-1, 3), a, loads, res)
+        x_new, _, _, _ = sim._line_search(x, E, grad, p.reshape(-1, 3), a, loads, res, sim.tendon_stiffness)
         if x_new is None:
             return x, it, False
         x = x_new
@@ -113,12 +116,14 @@ def _time_breakdown(sim, a, repeats=20):
         return (time.perf_counter() - t) / repeats * 1e3
 
     g = np.ones(x.size)
+    k = sim.tendon_stiffness
+    factor = sim._factors.current
     return {
-        "energy_ms": per_call(lambda: sim._energy(x, a, loads)),
-        "gradient_ms": per_call(lambda: sim._evaluate(x, a, loads)),
-        "gradient_hessian_assembly_ms": per_call(lambda: sim._evaluate(x, a, loads, want_hess=True)),
-        "numeric_factorization_ms": per_call(lambda: sim._factor.factorize(sim._data)),
-        "back_substitution_ms": per_call(lambda: sim._factor.solve(g)),
+        "energy_ms": per_call(lambda: sim._energy(x, a, loads, k)),
+        "gradient_ms": per_call(lambda: sim._evaluate(x, a, loads, k)),
+        "gradient_hessian_assembly_ms": per_call(lambda: sim._evaluate_hessian(x, a, loads, k)),
+        "numeric_factorization_ms": per_call(lambda: factor.factorize(sim._data)),
+        "back_substitution_ms": per_call(lambda: factor.solve(g)),
     }
 
 
@@ -209,6 +214,51 @@ def view_figures():
     n_surface = np.unique(hand.faces).size
     return {"view_messages_per_update": len(sent), "view_bytes_per_update": sent[0],
             "view_bytes_per_surface_vertex": sent[0] / n_surface, "view_surface_vertices": n_surface}
+
+
+def studio_edit_figures(n_moves=25, hand="four_finger", **simulator_options):
+    """The design studio's via-point drag, one move at a time: what
+    :class:`foamlab.design.studio.RoutingStudio` does between a pointer move and the
+    first solve (:meth:`~foamlab.design.studio.RoutingStudio.move_point`, then its
+    rebuild): the routing's via point moves over the skin, the hand is made with the new
+    routing (``Hand.with_routing``), the simulator re-made for it
+    (``Simulator.with_hand``) and copied for the live solver (``LiveSolver``). The hand's
+    routing has the studio's patches (``DEFAULT_PATCH_RADIUS``) on every tendon; the
+    third via point of the first tendon slides along the finger over 6 mm, back and
+    forth. Also times the copy's first solve (from rest at zero activations, as the live
+    solver's is), which makes the factorisations' symbolic analyses. Returns medians in
+    ms over ``n_moves`` moves (after 3 unmeasured ones).
+
+    Example
+    -------
+    >>> figures = studio_edit_figures(n_moves=2)
+    >>> sorted(figures)
+    ['studio_edit_first_solve_ms', 'studio_edit_moves', 'studio_edit_ms']
+    """
+    base = hands.get(hand)
+    routing = Routing.from_hand(base)
+    for name in routing.names:
+        routing.set_tendon(name, patch_radius=DEFAULT_PATCH_RADIUS)
+    sim = Simulator(base.with_routing(routing), **simulator_options)
+    name, i = routing.names[0], 2
+    start = routing.positions(name)[i]
+    along = np.array([0.0, 0.0, 1.0])
+    edit_s, solve_s = [], []
+    for k in range(n_moves + 3):
+        target = start + 0.0015 * ((k % 5) - 2) * along
+        t0 = time.perf_counter()
+        routing.move_via(name, i, target)
+        edited = base.with_routing(routing)
+        sim = sim.with_hand(edited, **simulator_options)
+        live = sim.copy()
+        t1 = time.perf_counter()
+        live.solve(np.zeros(edited.n_tendons))
+        t2 = time.perf_counter()
+        if k >= 3:
+            edit_s.append(t1 - t0)
+            solve_s.append(t2 - t1)
+    return {"studio_edit_ms": float(np.median(edit_s) * 1e3), "studio_edit_moves": n_moves,
+            "studio_edit_first_solve_ms": float(np.median(solve_s) * 1e3)}
 
 
 _BENCH_NOTEBOOK = {
@@ -310,19 +360,24 @@ def main(argv=None):
     parser.add_argument("--linear-solver", default="cholmod", choices=["cholmod", "qdldl"])
     parser.add_argument("--dataset", type=int, default=2000,
                         help="poses of dataset generation to time (0: skip)")
+    parser.add_argument("--edits", type=int, default=25,
+                        help="via-point moves of the design studio's edit path to time (0: skip)")
     parser.add_argument("--quick", action="store_true", help="a few of each, for a smoke test")
     parser.add_argument("--browser", action="store_true",
                         help="also time slider -> pixels in JupyterLab in headless Chromium (about a minute)")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     args = parser.parse_args(argv)
-    for name, least in (("solves", 1), ("steps", 1), ("baseline", 1), ("dataset", 0)):
+    for name, least in (("solves", 1), ("steps", 1), ("baseline", 1), ("dataset", 0), ("edits", 0)):
         if getattr(args, name) < least:
             parser.error(f"--{name} must be a whole number >= {least}, got {getattr(args, name)}")
     if args.quick:
         args.solves, args.steps, args.baseline, args.dataset = 3, 5, 1, min(args.dataset, 60)
+        args.edits = min(args.edits, 20)
     r = run_benchmark(args.solves, args.steps, args.baseline, args.seed, args.linear_solver,
                       args.dataset, args.hand)
     r.update(view_figures())
+    if args.edits:
+        r.update(studio_edit_figures(args.edits, args.hand, linear_solver=args.linear_solver))
     if args.browser:
         r.update(browser_figures())
     print(f"foamlab.bench  {r['hand']}  ({r['machine']}, linear solver {r['linear_solver']})")
@@ -346,6 +401,10 @@ def main(argv=None):
               f"iterations per pose, {r['dataset_unconverged']} unconverged")
     print(f"view: {r['view_messages_per_update']} message per pose update, {r['view_bytes_per_update']} bytes "
           f"= {r['view_bytes_per_surface_vertex']:.1f} bytes per surface vertex ({r['view_surface_vertices']})")
+    if args.edits:
+        print(f"studio edit (via point moved -> hand -> simulator ready), median of {r['studio_edit_moves']} "
+              f"moves: {r['studio_edit_ms']:.1f} ms (then the live solver's first solve "
+              f"{r['studio_edit_first_solve_ms']:.1f} ms)")
     if args.browser:
         print(f"browser (JupyterLab, headless Chromium): key press -> pose drawn {r['browser_key_to_frame_ms']:.0f} ms "
               f"median ({r['browser_key_to_frame_p90_ms']:.0f} ms p90; key -> pose sent "

@@ -187,6 +187,7 @@ class RoutingStudio:
         self.scene.on_pick(self._on_pick)
         self.scene.on_drag(self._on_drag)
         self.live = None
+        self.simulator = None
         self._rebuild()
         if converted:                           # on the edit line, which the solves leave alone
             self._edited("this hand's patches used the offset model, whose rest offsets do not turn with "
@@ -464,7 +465,9 @@ class RoutingStudio:
         if self.live is not None:
             self.live.close()
         self.scene.set_hand(self.hand)
-        self.simulator = Simulator(self.hand, **self.simulator_options)
+        # an edit keeps the mesh: the new simulator takes the old one's mesh precomputation
+        self.simulator = (Simulator(self.hand, **self.simulator_options) if self.simulator is None
+                          else self.simulator.with_hand(self.hand, **self.simulator_options))
         self.live = LiveSolver(self.simulator, self.scene, on_status=self._solved)
         self.activations = {n: self.activations.get(n, 0.0) for n in self.hand.tendon_names}
         self._carry_motion()

@@ -84,6 +84,10 @@ class ViaPoint:
     def to_dict(self) -> dict:
         return {"face": int(self.face), "bary": [float(b) for b in self.bary], "depth": float(self.depth)}
 
+    def __deepcopy__(self, memo) -> "ViaPoint":
+        # immutable: a copy of a routing (undo history, Routing.copy) shares its via points
+        return self
+
 
 @dataclass
 class TendonRoute:
@@ -131,11 +135,9 @@ class Routing:
         self.patch_model = patch_model
         self._tendons: dict = {}
         self._undo, self._redo = [], []
-        self._surface = None
-        self._geodesic = None
-        self._gap_cache: dict = {}          # straight segment (a pair of ViaPoints) -> gap (m)
-        self._patch_cache: dict = {}        # (ViaPoint, radius) -> affine patch (an edit re-embeds all)
-        self._skin_nodes = None
+        # what this mesh alone determines, shared with every copy (copy, with_patch_model)
+        self._mesh_caches = _MeshCaches()
+        self._embedded = (None, None)       # (the tendons' embedding key, their Embedding)
         for name, route in (tendons or {}).items():
             self._check_route(name, route)
             self._tendons[name] = route
@@ -144,7 +146,7 @@ class Routing:
         # the geodesic solver (potpourri3d) cannot be pickled: a dataset's Dask workers
         # receive the hand, and with it its routing; they rebuild the solver if they need it
         state = dict(self.__dict__)
-        state["_geodesic"] = None
+        state["_mesh_caches"] = self._mesh_caches.picklable()
         return state
 
     # ------------------------------------------------------------ building
@@ -204,7 +206,10 @@ class Routing:
     def copy(self) -> "Routing":
         twin = Routing(self.nodes, self.faces, self.tets, spacing=self.spacing, patch_model=self.patch_model)
         twin._tendons = copy.deepcopy(self._tendons)
-        twin._patch_cache = self._patch_cache            # the same mesh: the same patches
+        # the same mesh: the same surface, geodesic solver, patches and segment gaps; the
+        # same tendons: the same embedding (checked against them on use)
+        twin._mesh_caches = self._mesh_caches
+        twin._embedded = self._embedded
         return twin
 
     def with_patch_model(self, patch_model: str) -> "Routing":
@@ -479,7 +484,30 @@ class Routing:
 
     def embedding(self) -> Embedding:
         """Every tendon's points (via points and the points of geodesic segments) bound
-        into the mesh (see the module docstring)."""
+        into the mesh (see the module docstring). Computed once for the tendons as they
+        are (an edit, an undo or a change of patch model or spacing computes it afresh;
+        copies of this routing share it): do not write into its arrays.
+
+        Example
+        -------
+        >>> import foamlab
+        >>> r = Routing.from_hand(foamlab.hands.four_finger())
+        >>> r.embedding() is r.embedding() is r.copy().embedding()
+        True
+        >>> r.remove_tendon("finger1_left"); r.embedding().n_tendons
+        9
+        """
+        key = self._embedding_key()
+        if self._embedded[0] != key:
+            self._embedded = (key, self._embed_all())
+        return self._embedded[1]
+
+    def _embedding_key(self):
+        """Everything the embedding depends on besides the mesh (cheap to build and compare)."""
+        return (self.patch_model, self.spacing,
+                tuple((name, tuple(r.via), tuple(r.segments), r.patch_radius) for name, r in self._tendons.items()))
+
+    def _embed_all(self) -> Embedding:
         per_tendon = []
         for name, route in self._tendons.items():
             points = []
@@ -566,7 +594,7 @@ class Routing:
         """How far (m) each straight segment (a pair of ViaPoints) leaves the body, sampled
         at 4 inner points; one batched query for the segments not seen before (the studio
         validates on every edit, and most segments are unchanged)."""
-        cache = self._gap_cache
+        cache = self._mesh_caches.gaps
         new = [seg for seg in dict.fromkeys(segments) if seg not in cache]
         if new:
             surface = self._trimesh()
@@ -648,9 +676,10 @@ class Routing:
             return self._embed_in_tet(v)
         if patch_radius > 0 and self.patch_model == "affine":
             key = (v, patch_radius)
-            if key not in self._patch_cache:
-                self._patch_cache[key] = self._affine_patch(v, patch_radius)
-            return self._patch_cache[key]
+            patches = self._mesh_caches.patches
+            if key not in patches:
+                patches[key] = self._affine_patch(v, patch_radius)
+            return patches[key]
         p = self._rest_point(v)
         if patch_radius > 0:
             surface_nodes = self._surface_nodes()
@@ -704,26 +733,29 @@ class Routing:
         return self.tets[k], np.clip(bary[k], 0, None) / np.clip(bary[k], 0, None).sum(), np.zeros(3)
 
     def _surface_nodes(self):
-        if self._skin_nodes is None:                        # once per mesh: every patch asks
-            self._skin_nodes = np.unique(self.faces)
-        return self._skin_nodes
+        caches = self._mesh_caches
+        if caches.skin_nodes is None:                       # once per mesh: every patch asks
+            caches.skin_nodes = np.unique(self.faces)
+        return caches.skin_nodes
 
     def _trimesh(self):
-        if self._surface is None:
+        caches = self._mesh_caches
+        if caches.surface is None:
             import trimesh
-            self._surface = trimesh.Trimesh(self.nodes, self.faces, process=False)
-        return self._surface
+            caches.surface = trimesh.Trimesh(self.nodes, self.faces, process=False)
+        return caches.surface
 
     def _geodesic_points(self, a: ViaPoint, b: ViaPoint) -> np.ndarray:
         """Interior points of the surface's shortest path from a to b (edge-flip
         geodesic between the nearest surface vertices)."""
         import potpourri3d as pp3d
-        if self._geodesic is None:
+        caches = self._mesh_caches
+        if caches.geodesic is None:
             used = self._surface_nodes()
             local = np.full(len(self.nodes), -1)
             local[used] = np.arange(used.size)
-            self._geodesic = (pp3d.EdgeFlipGeodesicSolver(self.nodes[used], local[self.faces]), used, local)
-        solver, used, local = self._geodesic
+            caches.geodesic = (pp3d.EdgeFlipGeodesicSolver(self.nodes[used], local[self.faces]), used, local)
+        solver, used, local = caches.geodesic
         ends = []
         for v in (a, b):
             ends.append(int(local[self.faces[v.face][int(np.argmax(v.bary))]]))
@@ -734,3 +766,26 @@ class Routing:
         inner = path[1:-1]
         far = (np.linalg.norm(inner - pa, axis=1) >= self.spacing) & (np.linalg.norm(inner - pb, axis=1) >= self.spacing)
         return inner[far]
+
+
+class _MeshCaches:
+    """What a routing derives from its mesh alone, made when first asked for and never
+    changed after: the surface (trimesh, for projections and inside tests), the geodesic
+    solver, the affine patches ((ViaPoint, radius) -> weights) and the straight segments'
+    gaps ((ViaPoint, ViaPoint) -> m). Copies of a routing share one, so an edit in the
+    design studio (a routing copied into a new hand) rebuilds none of it."""
+
+    def __init__(self):
+        self.surface = None
+        self.geodesic = None
+        self.patches: dict = {}
+        self.gaps: dict = {}
+        self.skin_nodes = None
+
+    def picklable(self) -> "_MeshCaches":
+        # the geodesic solver (potpourri3d) cannot be pickled: a dataset's Dask workers
+        # receive the hand, and with it its routing; they rebuild the solver if they need it
+        twin = _MeshCaches()
+        twin.__dict__.update(self.__dict__)
+        twin.geodesic = None
+        return twin

@@ -315,3 +315,21 @@ def test_the_patch_model_is_saved_and_files_before_it_keep_the_offset_model(tmp_
         r.with_patch_model("rigid")
     with pytest.raises(ValueError, match="patch_model 'rigid' is not one of"):
         Routing.from_dict({**r.to_dict(), "patch_model": "rigid"}, hand.nodes, hand.faces, hand.tets)
+
+
+def test_the_embedding_is_computed_once_per_design_and_copies_share_the_mesh_caches():
+    hand = foamlab.hands.four_finger()
+    r = Routing.from_hand(hand)
+    first = r.embedding()
+    assert r.embedding() is first and r.copy().embedding() is first
+    assert hand.with_routing(r).embedding() is first            # the hand reads the routing's
+    r.set_tendon(r.names[0], patch_radius=0.003)                # an edit embeds afresh
+    changed = r.embedding()
+    assert changed is not first
+    twin = r.copy()
+    twin.move_via(r.names[0], 1, r.positions(r.names[0])[1] + [0.0, 0.0, 0.001])
+    assert twin.embedding() is not changed and r.embedding() is changed
+    assert twin._mesh_caches is r._mesh_caches                  # surface, patches, gaps: shared
+    fresh = Routing.from_dict(twin.to_dict(), hand.nodes, hand.faces, hand.tets)
+    for field in ("point_ptr", "w_ptr", "nodes", "weights", "offsets"):
+        np.testing.assert_array_equal(getattr(twin.embedding(), field), getattr(fresh.embedding(), field))
