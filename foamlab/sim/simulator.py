@@ -1199,8 +1199,8 @@ class Simulator:
         >>> sim = foamlab.Simulator(foamlab.hands.four_finger())
         >>> res = sim.solve(np.full(10, 0.2))
         >>> H = sim.factor_at(res)
-        >>> dg = sim.gradient(res.x, res.activations, forces={"finger1": (0.0, 0.0, -0.1)}) - \
-        ...     sim.gradient(res.x, res.activations)
+        >>> push = sim.gradient(res.x, res.activations, forces={"finger1": (0.0, 0.0, -0.1)})
+        >>> dg = push - sim.gradient(res.x, res.activations)
         >>> dx = -H.solve(dg.ravel()).reshape(-1, 3)       # the foam's response to 0.1 N
         >>> bool(dx[sim.hand.fingertips["finger1"], 2].mean() < 0)
         True

@@ -290,7 +290,8 @@ def test_a_soft_stage_that_stops_short_hands_its_iterate_on(four_finger_sim):
     loads = sim._loads(None)
     x, work = sim._soft_start(sim.rest, a, loads, 3, 1000.0)      # 3 iterations: the stage fails
     assert work["stages"] == 0 and work["stopped_short"]
-    assert sim._energy(x, a, loads) < sim._energy(sim.rest, a, loads)
+    k = sim.tendon_stiffness
+    assert sim._energy(x, a, loads, k) < sim._energy(sim.rest, a, loads, k)
     assert sim.tendon_stiffness == four_finger_sim.tendon_stiffness
 
 
@@ -464,7 +465,7 @@ def test_fast_kernels_match_the_reference_kernel(four_finger_sim):
     sim = four_finger_sim
     x = sim.solve(np.linspace(0, 0.4, 10)).x
     a = np.zeros(10)
-    E_fast, g_fast = sim._evaluate(x, a, sim._loads(None), want_hess=True)
+    E_fast, g_fast, _ = sim._evaluate_hessian(x, a, sim._loads(None), sim.tendon_stiffness)
     fast = sim._data.copy()
     grad = np.zeros_like(x)
     data = sim._base_data.copy()
