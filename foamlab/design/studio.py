@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import ipywidgets as w
 import numpy as np
 
 from foamlab._util import positive, widget_action
@@ -102,8 +103,6 @@ class RoutingStudio:
 
     def __init__(self, hand: Hand, *, patch_radius: float = 0.003, max_contraction: float = 0.5,
                  simulator_options=None, height: int = 460):
-        import ipywidgets as w
-
         if not isinstance(hand, Hand):
             raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.routing = Routing.from_hand(hand)
@@ -133,6 +132,23 @@ class RoutingStudio:
         self._quiet = False
         self.activations = {}
 
+        self.frames = finger_frames(self.hand)
+        self.recorder = Recorder(self.hand.tendon_names)
+        self.recordings: list = []                  # earlier motions, kept when the tendons change
+        self._make_controls()
+        self._connect()
+        self.live = None
+        self.simulator = None
+        self._rebuild()
+        if converted:                           # on the edit line, which the solves leave alone
+            self._edited("this hand's patches used the offset model, whose rest offsets do not turn with "
+                         "the fingers; the studio binds them affinely (foamlab.model.routing, its README)")
+        self.widget = self._arrange()
+
+    # ------------------------------------------------------------ the panel
+    def _make_controls(self) -> None:
+        """The panel's widgets: the tendon list, edit and mode buttons, helpers, motion
+        controls, the status and edit lines (the sliders come with each rebuild)."""
         self.tendon_list = w.Select(options=self.hand.tendon_names, value=self.selected, rows=8,
                                     description="tendons")
         self.name_box = w.Text(placeholder="name of a new tendon", layout=w.Layout(width="180px"))
@@ -145,28 +161,15 @@ class RoutingStudio:
                                             value="add")
         self.segment_kind = w.ToggleButtons(options=["straight", "geodesic"], value="straight",
                                             description="new segments")
-        self.frames = finger_frames(self.hand)
         self.finger_choice = w.Dropdown(options=list(self.frames), description="finger",
                                         layout=w.Layout(width="190px"))
         self.helper_buttons = {label: w.Button(description=label, layout=w.Layout(width="auto"))
                                for label in ("mirror", "copy to finger", "palm-side preset", "back-side preset")}
-        self.helper_buttons["mirror"].on_click(lambda _: self._ui(self.mirror))
-        self.helper_buttons["copy to finger"].on_click(lambda _: self._ui(self.copy_to, self.finger_choice.value))
-        self.helper_buttons["palm-side preset"].on_click(
-            lambda _: self._ui(self.add_preset, self.finger_choice.value, "palm"))
-        self.helper_buttons["back-side preset"].on_click(
-            lambda _: self._ui(self.add_preset, self.finger_choice.value, "back"))
-        self.recorder = Recorder(self.hand.tendon_names)
-        self.recordings: list = []                  # earlier motions, kept when the tendons change
         self.hold = w.BoundedFloatText(value=1.0, min=0.05, max=600.0, step=0.1, description="s to pose",
                                        layout=w.Layout(width="160px"))
         self.motion_path = w.Text(value="motion.json", description="file", layout=w.Layout(width="230px"))
         self.motion_buttons = {label: w.Button(description=label, layout=w.Layout(width="auto"))
                                for label in ("record pose", "play", "save motion", "clear poses")}
-        self.motion_buttons["record pose"].on_click(lambda _: self._ui(self.record_pose))
-        self.motion_buttons["play"].on_click(lambda _: self._ui(self.play_motion))
-        self.motion_buttons["save motion"].on_click(lambda _: self._ui(self.save_motion, self.motion_path.value))
-        self.motion_buttons["clear poses"].on_click(lambda _: self._ui(self.clear_poses))
         self.motion_line = w.HTML("no poses recorded")
         self.motion_line.add_class("foamlab-motion")
         self.info = w.HTML()
@@ -177,6 +180,20 @@ class RoutingStudio:
         self.edit_line.add_class("foamlab-edit")
         self.slider_box = w.VBox()
         self.sliders = {}
+
+    def _connect(self) -> None:
+        """Every widget and view callback; the buttons act through :meth:`_ui`, so a
+        failure is said on the status line."""
+        self.helper_buttons["mirror"].on_click(lambda _: self._ui(self.mirror))
+        self.helper_buttons["copy to finger"].on_click(lambda _: self._ui(self.copy_to, self.finger_choice.value))
+        self.helper_buttons["palm-side preset"].on_click(
+            lambda _: self._ui(self.add_preset, self.finger_choice.value, "palm"))
+        self.helper_buttons["back-side preset"].on_click(
+            lambda _: self._ui(self.add_preset, self.finger_choice.value, "back"))
+        self.motion_buttons["record pose"].on_click(lambda _: self._ui(self.record_pose))
+        self.motion_buttons["play"].on_click(lambda _: self._ui(self.play_motion))
+        self.motion_buttons["save motion"].on_click(lambda _: self._ui(self.save_motion, self.motion_path.value))
+        self.motion_buttons["clear poses"].on_click(lambda _: self._ui(self.clear_poses))
         self.tendon_list.observe(self._on_select, names="value")
         self.mode_buttons.observe(lambda c: setattr(self, "mode", c["new"]), names="value")
         self.buttons["new tendon"].on_click(lambda _: self._ui(self.new_tendon, self.name_box.value))
@@ -186,14 +203,11 @@ class RoutingStudio:
         self.buttons["redo"].on_click(lambda _: self._ui(self.redo))
         self.scene.on_pick(self._on_pick)
         self.scene.on_drag(self._on_drag)
-        self.live = None
-        self.simulator = None
-        self._rebuild()
-        if converted:                           # on the edit line, which the solves leave alone
-            self._edited("this hand's patches used the offset model, whose rest offsets do not turn with "
-                         "the fingers; the studio binds them affinely (foamlab.model.routing, README)")
-        # the view on top at full width (in an HBox a width:100% canvas gets no width)
-        self.widget = w.VBox([self.scene.view, self.status, w.HBox([
+
+    def _arrange(self):
+        """The layout: the view on top at full width, the controls and sliders below."""
+        # (in an HBox a width:100% canvas gets no width)
+        return w.VBox([self.scene.view, self.status, w.HBox([
             w.VBox([self.tendon_list, w.HBox([self.name_box, *self.buttons.values()]), self.mode_buttons,
                     self.segment_kind, w.HBox([self.finger_choice, *self.helper_buttons.values()]),
                     self.info, self.edit_line,
@@ -460,8 +474,6 @@ class RoutingStudio:
         self._rebuild()
 
     def _rebuild(self) -> None:
-        import ipywidgets as w
-
         if self.live is not None:
             self.live.close()
         self.scene.set_hand(self.hand)

@@ -13,6 +13,7 @@ manifold3d, tets with TetGen, tendons snapped to surface nodes), which is how th
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,10 @@ from foamlab.model.hand import Hand
 __all__ = ["four_finger", "anthropomorphic", "gripper", "three_finger", "from_surface", "available", "get",
            "shipped_surface", "reproducible_surface", "DATA_DIR", "BUILT_IN"]
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "data"
+#: the shipped hands, datasets and recorded results: the repository's ``data/`` folder, or the
+#: folder ``FOAMLAB_DATA`` names (for a foamlab installed from a wheel, away from its clone)
+DATA_DIR = Path(os.environ.get("FOAMLAB_DATA") or Path(__file__).resolve().parents[2] / "data")
+
 
 def four_finger() -> Hand:
     """The shipped four-finger validation hand (``data/four_finger.json``).
@@ -40,6 +44,10 @@ def four_finger() -> Hand:
 
 def _shipped(name):
     path = DATA_DIR / f"{name}.json"
+    if not DATA_DIR.is_dir():
+        raise FileNotFoundError(f"the shipped hands live in foamlab's data/ folder, not found at {DATA_DIR}: "
+                                f"set FOAMLAB_DATA to the data/ folder of a foamlab clone (or install "
+                                f"foamlab from its clone with `pip install -e .`)")
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing; rebuild it with "
                                 f"`foamlab hands build --hand {name}`")

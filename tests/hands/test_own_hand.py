@@ -1,6 +1,7 @@
 """A user's own hand, end to end: content-keyed outputs, hand files everywhere, units,
 damaged files and the messages a new user meets first."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -287,3 +288,14 @@ def test_the_hands_readme_own_hand_example_runs(tmp_path, monkeypatch):
     tip_rest = scope["hand"].rest_fingertips()[0]
     assert scope["res"].fingertip("tip")[0] < tip_rest[0] - 0.005        # the flexor curls it toward -x
     assert Hand.load(tmp_path / "my_finger.json").digest() == scope["hand"].digest()
+
+
+def test_a_wheel_installed_foamlab_finds_the_shipped_hands_through_foamlab_data(tmp_path):
+    # away from its clone the data folder is named by FOAMLAB_DATA; a wrong one says what to do
+    code = "import foamlab; print(foamlab.hands.four_finger().n_tendons)"
+    env = {**os.environ, "FOAMLAB_DATA": str(foamlab.hands.DATA_DIR)}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert done.returncode == 0 and done.stdout.strip() == "10", done.stderr
+    env["FOAMLAB_DATA"] = str(tmp_path / "nowhere")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path)
+    assert done.returncode == 1 and "set FOAMLAB_DATA to the data/ folder" in done.stderr
