@@ -4,6 +4,7 @@ widget callbacks that say when they fail."""
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import math
 import numbers
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CommandParser", "check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "whole",
+__all__ = ["CommandParser", "require_extra", "check_extent", "require_file", "write_json", "read_json", "Pacer", "positive", "whole",
            "widget_action", "status_html"]
 
 
@@ -300,3 +301,28 @@ class CommandParser(argparse.ArgumentParser):
                 and kwargs.get("action") not in ("help", "version"):
             kwargs["help"] = "(default: %(default)s)"
         return super().add_argument(*args, **kwargs)
+
+
+_PIP_NAMES = {"sklearn": "scikit-learn", "serial": "pyserial", "dynamixel_sdk": "dynamixel-sdk",
+              "stable_baselines3": "stable-baselines3"}
+
+
+def require_extra(chapter: str, modules) -> None:
+    """Refuse to load a chapter whose extra is not installed, saying which one to install
+    (``pip install .`` gives the simulator alone; each chapter above it is an extra).
+
+    Example
+    -------
+    >>> require_extra("view", ["numpy"])
+    >>> require_extra("demo", ["numpy", "no_such_package_here"])
+    Traceback (most recent call last):
+    ...
+    ModuleNotFoundError: foamlab.demo needs no_such_package_here, which is not installed: pip install \
+'foamlab[demo]' (or the whole workbook: pip install -r environment.txt)
+    """
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        names = ", ".join(_PIP_NAMES.get(m, m) for m in missing)
+        raise ModuleNotFoundError(f"foamlab.{chapter} needs {names}, which {'is' if len(missing) == 1 else 'are'} "
+                                  f"not installed: pip install 'foamlab[{chapter}]' (or the whole workbook: "
+                                  f"pip install -r environment.txt)", name=missing[0])

@@ -170,3 +170,59 @@ def test_imports_sit_at_the_top(mod):
             if getattr(node, "level", 0) or any(n == "foamlab" or n.startswith("foamlab.") for n in names):
                 inner.append(node.lineno)
     assert not inner, f"{mod}: foamlab imports inside functions at lines {inner}"
+
+
+# ------------------------------------------------------------ declared dependencies
+def _third_party(chapters=None, top_only=False) -> set:
+    import sys
+    found = set()
+    for mod, path in MODS.items():
+        if chapters is not None and chapter(mod) not in chapters:
+            continue
+        tree = ast.parse(path.read_text())
+        body = {id(n) for n in tree.body}
+        for node in ast.walk(tree):
+            if top_only and id(node) not in body:
+                continue
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            else:
+                continue
+            for name in names:
+                root = name.split(".")[0]
+                if root and root != "foamlab" and root not in sys.stdlib_module_names:
+                    found.add(root)
+    return found
+
+
+def _declared():
+    import re
+    import tomllib
+    project = tomllib.loads((PACKAGE.parent / "pyproject.toml").read_text())["project"]
+    norm = lambda req: re.split(r"[<>=!\[ ;]", req, maxsplit=1)[0].lower().replace("_", "-")
+    core = {norm(r) for r in project["dependencies"]}
+    extras = {k: {norm(r) for r in v} for k, v in project["optional-dependencies"].items()}
+    return core, extras
+
+
+def _distribution(module: str) -> str:
+    from importlib.metadata import packages_distributions
+    dists = packages_distributions().get(module, [module])
+    return dists[0].lower().replace("_", "-")
+
+
+def test_every_import_is_declared():
+    core, extras = _declared()
+    declared = core.union(*extras.values())
+    missing = sorted(m for m in _third_party() if _distribution(m) not in declared)
+    assert not missing, f"imported but declared in no pyproject.toml list: {missing}"
+
+
+def test_the_simulator_installs_alone():
+    # what `import foamlab` loads at module level (model, sim, hands) needs only the core list
+    core, _ = _declared()
+    needed = _third_party({"model", "sim", "hands", ""}, top_only=True) | {"numba", "cvxopt", "tetgen"}
+    missing = sorted(m for m in needed if _distribution(m) not in core)
+    assert not missing, f"the core (pip install .) lacks {missing}"

@@ -6,6 +6,10 @@
 - :mod:`~foamlab.design.motions`: record, play back and export motions
 - :mod:`~foamlab.design.routing_optimisation`: move via points so the hand reaches poses
 """
+from foamlab._util import require_extra
+
+require_extra("design", ["anywidget", "ipywidgets", "meshcat", "pandas", "tqdm"])
+
 from foamlab.design import motions, posing, routing_optimisation, studio, workspace
 
 __all__ = ["motions", "posing", "routing_optimisation", "studio", "workspace"]

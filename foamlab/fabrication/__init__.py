@@ -25,6 +25,10 @@ Example
 >>> sorted(fab.SERVOS)
 ['HS-311', 'XL430-W250', 'XM430-W350']
 """
+from foamlab._util import require_extra
+
+require_extra("fabrication", ["matplotlib", "manifold3d"])
+
 from foamlab.fabrication.bom import BillOfMaterials, bill_of_materials
 from foamlab.fabrication.foam import FLEXFOAM_IT_X, FoamMix, FoamProduct, foam_to_mix
 from foamlab.fabrication.mould import DEFAULT_BED, Mould, MouldError, MouldPart, mould, undercut_area

@@ -7,6 +7,10 @@
   (its names are this package's: ``foamlab.ik.compare``, ``foamlab.ik.learning_curve``, ...)
 - :mod:`~foamlab.ik.ordering`: why our Fig. 9 ranks the learners differently
 """
+from foamlab._util import require_extra
+
+require_extra("ik", ["sklearn", "gymnasium", "torch", "stable_baselines3", "matplotlib", "tqdm"])
+
 from foamlab.ik.evaluation import *  # noqa: F401,F403
 from foamlab.ik import datasets, evaluation, learners, ordering, rl
 from foamlab.ik.evaluation import __all__ as _evaluation_all

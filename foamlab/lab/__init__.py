@@ -14,6 +14,10 @@
 A motion's keyframes (:mod:`foamlab.model.keyframes`) are the model's: the design studio
 records them and the bench plays them.
 """
+from foamlab._util import require_extra
+
+require_extra("lab", ["sklearn", "serial", "pandas", "ipywidgets", "anywidget"])
+
 from foamlab.lab import hardware, teleop, widgets
 
 __all__ = ["hardware", "teleop", "widgets"]

@@ -8,6 +8,10 @@
 - :mod:`~foamlab.validation.identify`: fit the simulator's parameters to measurements
 - :mod:`~foamlab.validation.virtual_lab`: a SYNTHETIC capture of a simulated "physical" hand
 """
+from foamlab._util import require_extra
+
+require_extra("validation", ["ezc3d", "matplotlib", "tqdm"])
+
 from foamlab.validation.compare import *  # noqa: F401,F403
 from foamlab.validation import compare, identify, mocap, protocol, virtual_lab
 from foamlab.validation.compare import __all__ as _compare_all
