@@ -13,6 +13,7 @@ import stat
 import time
 from contextlib import contextmanager
 from pathlib import Path
+import html
 
 import numpy as np
 
@@ -74,8 +75,6 @@ def widget_action(action, report):
 
 def status_html(text: str, error: bool = False) -> str:
     """``text`` for a widget's status line: escaped, red if it is an error."""
-    import html
-
     return f'<span style="color:{"#a00" if error else "#333"}">{html.escape(text)}</span>'
 
 

@@ -22,6 +22,8 @@ from __future__ import annotations
 import json
 import platform
 import time
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
@@ -275,8 +277,6 @@ def browser_figures(presses=20, drag_seconds=2.0):
     """Slider to pixels in JupyterLab in headless Chromium: key press -> the new pose
     drawn (median), and a drag across a slider's range: poses drawn per second and the
     delay from releasing the mouse to the last pose drawn."""
-    import tempfile
-    from pathlib import Path
 
     if chromium_path() is None:
         raise RuntimeError("the browser figures need Chromium (apt-get install chromium)")

@@ -5,6 +5,7 @@ The graph is built from the source (module-level and function-level imports alik
 an import hidden inside a function cannot hide a cycle.
 """
 import ast
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -167,14 +168,20 @@ def test_imports_sit_at_the_top(mod):
     for node in ast.walk(tree):
         if isinstance(node, (ast.Import, ast.ImportFrom)) and id(node) not in top:
             names = [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in node.names]
-            if getattr(node, "level", 0) or any(n == "foamlab" or n.startswith("foamlab.") for n in names):
+            roots = {n.split(".")[0] for n in names}
+            if getattr(node, "level", 0) or roots & LIGHT:
                 inner.append(node.lineno)
-    assert not inner, f"{mod}: foamlab imports inside functions at lines {inner}"
+    assert not inner, f"{mod}: imports of foamlab or of light modules inside functions at lines {inner}"
+
+
+# what a function need not defer: foamlab itself, the standard library (but termios, which only
+# POSIX has) and the core's light numerical libraries; the rest (torch, scikit-learn, widgets,
+# pyserial, ...) may load where it is first needed
+LIGHT = ({"foamlab", "numpy", "scipy", "trimesh", "manifold3d"} | set(sys.stdlib_module_names)) - {"termios"}
 
 
 # ------------------------------------------------------------ declared dependencies
 def _third_party(chapters=None, top_only=False) -> set:
-    import sys
     found = set()
     for mod, path in MODS.items():
         if chapters is not None and chapter(mod) not in chapters:

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.optimize import lsq_linear
 
 from foamlab._util import positive
 from foamlab.sim.simulator import Simulator, SolveResult, SolverError
@@ -390,8 +391,6 @@ def gauss_newton(sim, S, goal, a, res, *, low=0.0, high=1.0, done=None, max_iter
     default all) says which activations may change. Returns (a, res, r, steps, solves,
     stop reason). :func:`reach` and :meth:`foamlab.design.workspace.Workspace.closest_approach`
     are built on it."""
-    from scipy.optimize import lsq_linear
-
     solves = 0
     free = np.ones(len(a), bool) if free is None else np.asarray(free, bool)
     a, res = _tighten(sim, np.clip(a, low, high), res, high, free)

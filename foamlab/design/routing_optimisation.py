@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import minimize
 
 from foamlab._util import positive
 from foamlab.design.posing import reach, target_points
@@ -197,7 +198,6 @@ def optimise_tendon(hand, tendon: str, targets, *, via=None, max_evals: int = 60
     (True, True)
     """
     t0 = time.perf_counter()
-    from scipy.optimize import minimize
 
 
     if not isinstance(hand, Hand):

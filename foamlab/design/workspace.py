@@ -31,8 +31,10 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
+import html
 
 import numpy as np
+from scipy.spatial import ConvexHull, Delaunay, QhullError
 
 from foamlab._util import replacing, require_file
 from foamlab.design.posing import gauss_newton, selector
@@ -269,8 +271,6 @@ class Workspace:
 
 
 def _volume(points, alpha=None) -> float:
-    from scipy.spatial import ConvexHull, Delaunay, QhullError
-
     if len(points) < 4:
         return 0.0
     try:
@@ -494,8 +494,6 @@ def compare_view(ws_a: Workspace, ws_b: Workspace, labels=("A", "B"), *, height:
     >>> [s.prefix for s in box.scenes], len(box.scenes[0].view.layers)
     (['all tendons', 'no laterals'], 2)
     """
-    import html
-
     import ipywidgets as w
 
     for ws, label in zip((ws_a, ws_b), ("first", "second")):

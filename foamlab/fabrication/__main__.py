@@ -15,6 +15,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+import json
 
 from foamlab._util import CommandParser, write_json
 from foamlab.fabrication.bom import bill_of_materials
@@ -113,8 +114,6 @@ def _sewing(args):
 
 
 def _refinement(args):
-    import json
-
     levels = EXTENDED_LEVELS if args.extended else REFINEMENT_LEVELS
     study = refinement_study(levels, activation=args.activation,
                              patch_radius=None if args.patch_mm is None else args.patch_mm * 1e-3,

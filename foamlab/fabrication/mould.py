@@ -39,6 +39,10 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+import manifold3d as mf
+from scipy.spatial import cKDTree
+from scipy.sparse.csgraph import connected_components
+from scipy.sparse import coo_matrix
 
 from foamlab._util import positive, replacing, write_json
 from foamlab.hands.catalogue import get
@@ -219,8 +223,6 @@ def _atomic_bytes(path: Path, data: bytes) -> None:
 
 
 def _to_manifold(mesh: trimesh.Trimesh):
-    import manifold3d as mf
-
     m = mf.Manifold(mf.Mesh64(vert_properties=np.ascontiguousarray(mesh.vertices, np.float64),
                               tri_verts=np.ascontiguousarray(mesh.faces, np.uint32)))
     if m.status() != mf.Error.NoError or m.is_empty():
@@ -253,8 +255,6 @@ def _affine(R, t=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 def _cylinder(p, q, radius, segments):
     """A manifold3d cylinder from point p to point q."""
-    import manifold3d as mf
-
     p, q = np.asarray(p, float), np.asarray(q, float)
     length = float(np.linalg.norm(q - p))
     c = mf.Manifold.cylinder(length, radius, radius, segments)
@@ -358,8 +358,6 @@ def _pour_point(mesh, man, up, interior=None, reach=1.0):
     inscribed balls, approximately: distances to 20,000 surface samples), the one with
     the shortest way straight up out of the hand and nothing of the hand above that.
     Returns (entry point on the surface, thickest point, its distance to the surface)."""
-    from scipy.spatial import cKDTree
-
     tree = cKDTree(_surface_samples(mesh))
     if interior is None:
         lo, hi = mesh.bounds
@@ -397,9 +395,6 @@ def _high_points(mesh, up, radius, tol=1e-6):
     """Clusters of surface vertices that no point of the surface within ``radius`` rises
     above (where air collects under a ceiling when the mould stands with ``up`` up); one
     point per cluster: its highest vertex nearest the cluster's middle."""
-    from scipy.sparse.csgraph import connected_components
-    from scipy.sparse import coo_matrix
-    from scipy.spatial import cKDTree
 
     V = np.asarray(mesh.vertices)
     z = V @ up
@@ -527,8 +522,6 @@ def mould(hand_or_surface, *, wall: float = 0.010, parting=None, keys: int = 4,
     >>> [p.watertight and p.manifold for p in m.parts]
     [True, True]
     """
-    import manifold3d as mf
-
     wall = _positive(wall, "wall", "m")
     key_radius = _positive(key_radius, "key_radius", "m")
     if not (isinstance(clearance, (int, float)) and math.isfinite(clearance) and 0 <= clearance < key_radius):
@@ -737,8 +730,6 @@ def _key_centres(n, hand_l, channels, lo, hi, level, radius, surface, R):
     """Up to n key centres (x, y) on the parting plane z = level of the local frame:
     at least radius + a minimum wall from the hand (in 3-D), the channels and the
     block's sides, spread out (farthest-point order, starting farthest from the hand)."""
-    from scipy.spatial import cKDTree
-
     if n == 0:
         return []
     margin = radius + _MIN_WALL
@@ -759,7 +750,6 @@ def _key_centres(n, hand_l, channels, lo, hi, level, radius, surface, R):
     ok = outside & (dist >= margin)
     if not channels.is_empty():
         # a key must not touch a channel: test a small sphere around it
-        import manifold3d as mf
         for k in np.nonzero(ok)[0]:
             ball = mf.Manifold.sphere(margin, 12).translate(tuple(pts3[k]))
             if not (ball ^ channels).is_empty():

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+import time
 
 import numpy as np
 
@@ -146,8 +147,6 @@ def tendon_demands(sim: Simulator, *, samples: int = 32, seed: int = 0, slack: f
     >>> d.n_poses, d.n_converged, bool(np.all(d.travel > d.shortening))
     (4, 4, True)
     """
-    import time
-
     if not isinstance(sim, Simulator):
         raise ValueError(f"sim must be a foamlab.Simulator, got {type(sim).__name__}")
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:

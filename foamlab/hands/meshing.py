@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from foamlab._util import check_extent
 from foamlab.model.hand import boundary_faces
@@ -154,8 +155,6 @@ def crossing_faces(vertices, faces):
     detected: an edge lying exactly in the plane of a face it meets, where the faces'
     planes differ (TetGen still runs in a child process for such cases).
     """
-    from scipy.spatial import cKDTree
-
     v = np.asarray(vertices, float)
     f = np.asarray(faces, np.int64)
     T = v[f]

@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+import manifold3d as mf
 
 from foamlab.hands.assembly import assemble
 from foamlab.hands.meshing import as_trimesh, crossing_faces
@@ -91,8 +94,6 @@ def repair(surface, max_hole_edges: int = 12):
 
 def _boundary_loops(edges) -> list:
     """Connected groups of boundary edges (each group a hole), as lists of vertices."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
 
     verts, inverse = np.unique(edges, return_inverse=True)
     inverse = inverse.reshape(-1, 2)
@@ -126,8 +127,6 @@ def _finger_axis(mesh, tip):
     """(the end of the finger's centre line, its axis): the principal direction of the
     piece of surface within FINGER_REACH of a fingertip that holds it (connected through
     the mesh, so a neighbouring finger's skin is not counted), pointing to the tip."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
 
     vertices = mesh.vertices
     near = np.linalg.norm(vertices - tip, axis=1) <= FINGER_REACH
@@ -178,8 +177,6 @@ def _cut_below_wrist(mesh):
     a vertex, or a flat face retriangulated into overlapping triangles); each try is
     checked, with manifold3d's trim and then trimesh's slice capped by earcut, and the
     plane is moved by up to 0.5 mm until one is clean."""
-    import manifold3d as mf
-
     for shift in (0.0, 2e-4, -2e-4, 5e-4, -5e-4):
         moved = mesh.copy()
         moved.vertices[:, 2] -= shift

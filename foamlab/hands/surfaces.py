@@ -28,6 +28,7 @@ import math
 import numpy as np
 import scipy.sparse as sp
 import trimesh
+import manifold3d as mf
 
 __all__ = ["sphere", "ellipsoid", "rounded_box", "finger", "smooth_union", "cut_below",
            "surface_from_sdf"]
@@ -150,8 +151,6 @@ def surface_from_sdf(sdf, bounds, edge_length, *, iterations=15, step=0.6):
     A shape cut flat by :func:`cut_below` keeps its flat face: vertices on it and next
     to it stay put and the others are projected onto the uncut shape, so the relaxation
     cannot fold the crease where the flat face meets the rest."""
-    import manifold3d as mf
-
     lo, hi = (np.asarray(c, float) for c in bounds)
     if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi > lo):
         raise ValueError(f"bounds must be two corners (lo, hi) of a box, lo < hi, got {bounds!r}")

@@ -19,6 +19,8 @@ import csv
 import json
 import time
 from pathlib import Path
+import pickle
+import hashlib
 
 import numpy as np
 
@@ -252,8 +254,6 @@ def _model_path(models, name, size, seed):
 
 
 def _store(path, model, fit_s):
-    import pickle
-
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     with open(tmp, "wb") as f:
@@ -279,8 +279,6 @@ def _prefit_mlps(size, seeds, train, models):
 def _fit(name, size, seed, train, simulator, models=None):
     """Fit one learner, or load it from the model store (fitted models are saved
     there, so an interrupted comparison never fits the same model twice)."""
-    import pickle
-
     path = _model_path(models, name, size, seed)
     if path is not None and path.exists():
         with open(path, "rb") as f:
@@ -301,8 +299,6 @@ def _fit(name, size, seed, train, simulator, models=None):
 
 
 def _digest(ds: Dataset) -> str:
-    import hashlib
-
     h = hashlib.sha1(np.ascontiguousarray(ds.activations).tobytes())
     h.update(np.ascontiguousarray(ds.fingertips).tobytes())
     return h.hexdigest()

@@ -17,7 +17,11 @@ in metres.
 """
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
+from scipy.spatial import cKDTree
+from scipy.optimize import lsq_linear
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.exceptions import NotFittedError
 
@@ -78,8 +82,6 @@ class NearestNeighbor(_Learner):
         self.low, self.high = low, high
 
     def fit(self, fingertips, activations):
-        from scipy.spatial import cKDTree
-
         X, Y = _check_xy(fingertips, activations)
         self.tree_, self.Y_ = cKDTree(X), Y.copy()
         self.n_features_in_ = X.shape[1]
@@ -263,8 +265,6 @@ class LocalLinear(_Learner):
         self.k, self.ridge, self.low, self.high = k, ridge, low, high
 
     def fit(self, fingertips, activations):
-        from scipy.spatial import cKDTree
-
         whole(self.k, "k", what=" (training poses per local fit)")
         if not (np.isfinite(self.ridge) and self.ridge >= 0):
             raise ValueError(f"ridge must be a number >= 0, got {self.ridge!r}")
@@ -458,8 +458,6 @@ class SimulationRefined(_Learner):
         make slack (predicted tension T + G s < 0) is held at zero predicted tension
         instead (a row SLACK_WEIGHT (G s + T) added, then the step solved again): past
         that point it no longer pulls, so J, which assumes it does, mispredicts there."""
-        from scipy.optimize import lsq_linear
-
         scale = np.einsum("ij,ij->j", J, J)
         damping = np.sqrt(lam * (scale + self.damping_floor * scale.max()) + 1e-12)
         lo, hi = self.low - a, self.high - a
@@ -656,8 +654,6 @@ class DDPGHER(_Learner):
 
     def _run_key(self, goals):
         """What a saved run must share with this fit to be continued by it."""
-        import hashlib
-
         # the setup options added later count only where they differ from their defaults,
         # so that runs saved before them still resume
         later = {"goal_units": "m", "action": "delta", "net_arch": None}

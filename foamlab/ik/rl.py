@@ -32,6 +32,7 @@ import pickle
 import random
 import shutil
 from pathlib import Path
+import json
 
 import gymnasium as gym
 import numpy as np
@@ -392,8 +393,6 @@ def save_policy(actor, path, header):
     -------
     See :meth:`foamlab.ik.learners.DDPGHER.save_policy`, which calls this.
     """
-    import json
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"actor/{k}": v.detach().cpu().numpy() for k, v in actor.state_dict().items()}
@@ -408,8 +407,6 @@ def save_policy(actor, path, header):
 def read_policy(path):
     """``(header, actor_weights)`` of a file written by :func:`save_policy`; a file
     that is not one is refused with the reason."""
-    import json
-
     import torch
 
     path = Path(path)

@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from foamlab._util import whole
 from foamlab.model.activations import check_activations
@@ -142,7 +143,5 @@ class PoseSet:
     def coverage(self, n_probe=4000, high=1.0, seed=0) -> float:
         """Mean distance from random activation vectors (uniform in [0, high]) to the
         nearest pose of the set: lower means the set covers the space better."""
-        from scipy.spatial import cKDTree
-
         probes = high * np.random.default_rng(seed).random((n_probe, self.activations.shape[1]))
         return float(cKDTree(self.activations).query(probes)[0].mean())

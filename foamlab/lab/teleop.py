@@ -12,6 +12,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+import os
+import multiprocessing as mp
 
 import numpy as np
 
@@ -53,8 +55,6 @@ class LoopStats:
 def _mirror_worker(hand, options, conn):
     """Child process: solve the latest activations it is sent, send back positions.
     It runs at low priority: on a busy machine the control loop comes first."""
-    import os
-
     try:
         os.nice(10)
     except (AttributeError, OSError):
@@ -81,8 +81,6 @@ class _Mirror(threading.Thread):
     GIL for milliseconds at a time and slow the loop (and in-process emulators)."""
 
     def __init__(self, simulator, scene):
-        import multiprocessing as mp
-
         super().__init__(daemon=True)
         self.scene, self.frames, self.error = scene, 0, None
         ctx = mp.get_context("spawn")        # no fork: the loop process has threads

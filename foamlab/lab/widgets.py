@@ -3,6 +3,9 @@ keyframe editor and a loop-rate display. Each works with or without hardware and
 be driven from code (set ``.value``, call ``.click()``), which the tests do."""
 from __future__ import annotations
 
+import time
+import threading
+
 import numpy as np
 
 from foamlab._util import status_html, widget_action
@@ -145,14 +148,10 @@ class LoopMonitor:
             self._latest = (stats.cycles, list(stats.own_ms[-self.every:]),
                             list(stats.glove_ms[-self.every:]), np.array(activations))
             if self._thread is None or not self._thread.is_alive():
-                import threading
-
                 self._thread = threading.Thread(target=self._redraw, daemon=True)
                 self._thread.start()
 
     def _redraw(self):
-        import time
-
         shown, idle = None, 0.0
         while idle < 2.0:
             latest = self._latest

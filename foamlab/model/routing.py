@@ -37,6 +37,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
+from scipy.optimize import nnls
 
 from foamlab.model.embedding import Embedding
 
@@ -257,7 +259,6 @@ class Routing:
             raise ValueError(f"a via point is a node index, a 3D point (3 numbers, m) or a ViaPoint, got {where!r}")
         surface = self._trimesh()
         closest, distance, face = surface.nearest.on_surface(p[None])
-        import trimesh
         bary = trimesh.triangles.points_to_barycentric(surface.triangles[face], closest)[0]
         bary = np.clip(bary, 0.0, None)
         return ViaPoint(int(face[0]), tuple(bary / bary.sum()), float(depth))
@@ -699,8 +700,6 @@ class Routing:
         triangle's barycentric weights are one such set, so there always is one, and the
         change is never larger than going over to them. Non-negative: every node of a patch
         is pulled the way the tendon pulls, as the skin around a stitch is."""
-        from scipy.optimize import nnls
-
         p = self._rest_point(v)
         skin = self._surface_nodes()
         near = skin[np.linalg.norm(self.nodes[skin] - p, axis=1) < patch_radius]
@@ -740,7 +739,6 @@ class Routing:
     def _trimesh(self):
         caches = self._mesh_caches
         if caches.surface is None:
-            import trimesh
             caches.surface = trimesh.Trimesh(self.nodes, self.faces, process=False)
         return caches.surface
 

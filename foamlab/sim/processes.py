@@ -11,6 +11,9 @@ it saves.
 from __future__ import annotations
 
 import os
+import pickle
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -39,8 +42,6 @@ _shared = _NOTHING            # in a worker: the unpickled ``shared`` object of 
 
 
 def _start_worker(initializer, initargs, shared_bytes):
-    import pickle
-
     from threadpoolctl import threadpool_limits
 
     global _shared
@@ -71,9 +72,6 @@ def spawned_map(function, tasks, jobs, initializer=None, initargs=(), shared=_NO
     >>> list(spawned_map(pow, [1, 2, 3], jobs=2, shared=10))
     [10, 100, 1000]
     """
-    import multiprocessing
-    import pickle
-    from concurrent.futures import ProcessPoolExecutor
 
     shared_bytes = None if shared is _NOTHING else pickle.dumps(shared)
     # spawned, not forked: a fork of a kernel that has run torch can hang

@@ -46,6 +46,8 @@ import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+import trimesh
+from scipy.optimize import least_squares
 
 from foamlab.hands.catalogue import get
 from foamlab.model.hand import Hand
@@ -252,8 +254,6 @@ def via_fields(hand: Hand, radius: float = VIA_RADIUS) -> np.ndarray:
     >>> float(np.median(np.linalg.norm(F[0, path], axis=1)))      # the route itself moves 1 m per m
     1.0
     """
-    import trimesh
-
     X = hand.nodes
     normals = trimesh.Trimesh(X, hand.faces, process=False).vertex_normals
     z_pins = hand.nodes[hand.pins]
@@ -288,8 +288,6 @@ def _slide_on_surface(hand: Hand, d: np.ndarray) -> np.ndarray:
     """Node displacements d (n, 3) with the surface nodes' components off the surface
     removed: out of the span of the (distinct, within 10 degrees) normals of the faces
     around each surface node."""
-    import trimesh
-
     mesh = trimesh.Trimesh(hand.nodes, hand.faces, process=False)
     fn = mesh.face_normals
     out = d.copy()
@@ -849,8 +847,6 @@ def fit(measurements, model: HandModel | None = None, *, hand="four_finger", mar
     ...
     ValueError: unknown parameter group(s) ['stiffness']; choose from youngs_modulus, poisson_ratio, density, slack, hysteresis, via
     """
-    from scipy.optimize import least_squares
-
     groups = _check_groups(groups)
     analyse = tuple(g for g in _check_groups(analyse) if g not in groups)
     if not groups:

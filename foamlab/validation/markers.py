@@ -27,6 +27,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from foamlab._util import read_json, write_json
 from foamlab.hands.catalogue import get
@@ -354,8 +355,6 @@ class MarkerModel:
         >>> bool(np.abs(tips - foamlab.hands.four_finger().rest_fingertips()).max() < 0.0015)
         True
         """
-        import trimesh
-
         hand = _hand(hand)
         mesh = trimesh.Trimesh(hand.nodes, hand.faces, process=False)
         centre = hand.nodes.mean(axis=0)
@@ -457,7 +456,6 @@ class MarkerModel:
                     pos.append(np.asarray(m["position"], float))
                 else:
                     if normals is None:
-                        import trimesh
                         normals = trimesh.Trimesh(hand.nodes, hand.faces, process=False).vertex_normals
                     node = int(m["node"])
                     if not 0 <= node < hand.n_nodes:
@@ -481,8 +479,6 @@ def _hand(spec) -> Hand:
 def attach_points(nodes, faces, points):
     """(face, barycentric, height) of the surface point closest to each point: the
     point is ``height`` off the surface along that face's outward normal."""
-    import trimesh
-
     mesh = trimesh.Trimesh(nodes, faces, process=False)
     q, _, face = trimesh.proximity.closest_point(mesh, points)
     bary = trimesh.triangles.points_to_barycentric(nodes[faces[face]], q)

@@ -23,6 +23,7 @@ import warnings
 
 import numpy as np
 from scipy.spatial.transform import Rotation
+import trimesh
 
 from foamlab.validation.markers import MarkerModel
 
@@ -161,7 +162,6 @@ def register(points, model, *, rest=None, icp: bool = True, noise: float = 0.000
     iterations = 0
     mesh = None
     if icp and isinstance(model, MarkerModel) and (on_foam & used).any():
-        import trimesh
         mesh = trimesh.Trimesh(nodes, model.hand.faces, process=False)
         R, t, iterations = _icp(P, M, used, on_foam, model._heights, mesh, R, t, noise, placement, surface,
                                 max_iter)
@@ -171,7 +171,6 @@ def register(points, model, *, rest=None, icp: bool = True, noise: float = 0.000
     rms = float(np.sqrt(np.mean(resid[used] ** 2)))
     surf_rms = surf_bare = math.nan
     if isinstance(model, MarkerModel) and (on_foam & used).any():
-        import trimesh
         mesh = mesh or trimesh.Trimesh(nodes, model.hand.faces, process=False)
         sel = on_foam & used
         q, dist, face = trimesh.proximity.closest_point(mesh, Y[sel])
@@ -188,8 +187,6 @@ def _icp(P, M, used, on_foam, heights, mesh, R, t, noise, placement, surface, ma
     from the model place, weighted by the placement uncertainty), point-to-point for the
     platform. Small rotations about the markers' centroid; correspondences re-found each
     iteration."""
-    import trimesh
-
     idx = np.nonzero(used)[0]
     foam = on_foam[idx]
     w_p = 1.0 / noise

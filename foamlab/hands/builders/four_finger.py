@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+import manifold3d as mf
 
 from foamlab.hands.assembly import surface_nodes
 from foamlab.hands.meshing import tetrahedralize
@@ -55,8 +56,6 @@ def surface(edge_length: float = 0.006) -> trimesh.Trimesh:
     >>> surface().is_watertight
     True
     """
-    import manifold3d as mf
-
     palm = mf.Manifold.cube((2 * PALM_HALF, 2 * PALM_HALF, PALM_HEIGHT), center=False) \
         .translate((-PALM_HALF, -PALM_HALF, 0.0))
     solid = palm
