@@ -52,7 +52,7 @@ def _tendon_names(source) -> tuple:
         if len(set(source)) != len(source):
             raise ValueError(f"tendon names must differ, got {list(source)}")
         return tuple(source)
-    raise ValueError(f"a Recorder records the tendons of a Hand, a Simulator, a TendonPanel or a list of "
+    raise TypeError(f"a Recorder records the tendons of a Hand, a Simulator, a TendonPanel or a list of "
                      f"tendon names, got {type(source).__name__}")
 
 
@@ -68,7 +68,7 @@ def thin(keyframes: Keyframes, tolerance: float) -> Keyframes:
     [0.0, 2.0, 3.0]
     """
     if not isinstance(keyframes, Keyframes):
-        raise ValueError(f"thin needs a foamlab.model.keyframes.Keyframes (e.g. a Recorder's keyframes()), "
+        raise TypeError(f"thin needs a foamlab.model.keyframes.Keyframes (e.g. a Recorder's keyframes()), "
                          f"got {type(keyframes).__name__}")
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ValueError(f"tolerance must be a number >= 0 (activation units), got {tolerance!r}")
@@ -248,7 +248,7 @@ class Recorder:
     # ------------------------------------------------------------ internals
     def _panel_activations(self, panel):
         if not (hasattr(panel, "sliders") and hasattr(panel, "activations")):
-            raise ValueError(f"expected a foamlab.view.live.TendonPanel, got {type(panel).__name__}")
+            raise TypeError(f"expected a foamlab.view.live.TendonPanel, got {type(panel).__name__}")
         names = tuple(s.description for s in panel.sliders)
         if names != self.tendon_names:
             raise ValueError(f"the panel's tendons {list(names)} are not this recorder's "
@@ -277,7 +277,7 @@ class Recorder:
 
 def _check_motion(keyframes, sim):
     if not isinstance(keyframes, Keyframes):
-        raise ValueError(f"expected foamlab.model.keyframes.Keyframes (Recorder.keyframes() makes them), "
+        raise TypeError(f"expected foamlab.model.keyframes.Keyframes (Recorder.keyframes() makes them), "
                          f"got {type(keyframes).__name__}")
     if tuple(keyframes.tendon_names) != tuple(sim.hand.tendon_names):
         raise ValueError(f"the motion's tendons {list(keyframes.tendon_names)} are not the hand's "

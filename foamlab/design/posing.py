@@ -99,7 +99,7 @@ def _point3(value, what) -> np.ndarray:
 
 def _check_sim(sim):
     if not isinstance(sim, Simulator):
-        raise ValueError(f"the first argument must be a foamlab.Simulator, got {type(sim).__name__}")
+        raise TypeError(f"the first argument must be a foamlab.Simulator, got {type(sim).__name__}")
 
 
 # ------------------------------------------------------------------------ poke
@@ -253,7 +253,7 @@ def poke(sim, node, target, stiffness: float = DEFAULT_POKE_STIFFNESS, x0=None, 
     elif isinstance(x0, SolveResult):
         start = x0
     elif x0 is not None:
-        raise ValueError(f"x0 must be a PokeResult, a SolveResult or None, got {type(x0).__name__}")
+        raise TypeError(f"x0 must be a PokeResult, a SolveResult or None, got {type(x0).__name__}")
     if start is not None and not start.converged:
         start = None
     if activations is None:

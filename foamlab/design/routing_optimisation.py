@@ -201,7 +201,7 @@ def optimise_tendon(hand, tendon: str, targets, *, via=None, max_evals: int = 60
 
 
     if not isinstance(hand, Hand):
-        raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+        raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
     base = Routing.from_hand(hand)
     if tendon not in base.names:
         raise ValueError(f"no tendon {tendon!r}; this hand's tendons are {', '.join(base.names)}")

@@ -104,7 +104,7 @@ class RoutingStudio:
     def __init__(self, hand: Hand, *, patch_radius: float = 0.003, max_contraction: float = 0.5,
                  simulator_options=None, height: int = 460):
         if not isinstance(hand, Hand):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.routing = Routing.from_hand(hand)
         # a design binds its patches affinely; a hand file of the offset model (the shipped
         # patched hands) is converted, and the status line says so (foamlab.model.routing)

@@ -324,7 +324,7 @@ def sample(sim, n: int = 200, seed=0, low=0.0, high=1.0, *, progress: bool = Fal
     (8, (8, 4, 3))
     """
     if not isinstance(sim, Simulator):
-        raise ValueError(f"sample needs a foamlab.Simulator, got {type(sim).__name__}")
+        raise TypeError(f"sample needs a foamlab.Simulator, got {type(sim).__name__}")
     hand = sim.hand
     t0 = time.perf_counter()
     A = draw_activations(hand.tendon_names, n, seed, low, high)
@@ -381,7 +381,7 @@ def opposition(sim, fingers=None, thumb: str = "thumb", tol: float = 5e-3, start
     True
     """
     if not isinstance(sim, Simulator):
-        raise ValueError(f"opposition needs a foamlab.Simulator, got {type(sim).__name__}")
+        raise TypeError(f"opposition needs a foamlab.Simulator, got {type(sim).__name__}")
     hand = sim.hand
     names = hand.fingertip_names
     if thumb not in names:

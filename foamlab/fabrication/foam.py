@@ -144,7 +144,7 @@ def foam_to_mix(volume: float, product: FoamProduct = FLEXFOAM_IT_X, *, density:
     if volume > 1e-1:
         raise ValueError(f"volume {volume} m^3 is larger than any hand; give m^3 (1 cm^3 = 1e-6 m^3)")
     if not isinstance(product, FoamProduct):
-        raise ValueError(f"product must be a FoamProduct, got {type(product).__name__}")
+        raise TypeError(f"product must be a FoamProduct, got {type(product).__name__}")
     rho = product.density if density is None else float(density)
     if not (math.isfinite(rho) and 0 < rho < product.liquid_density):
         raise ValueError(f"density must be a cured density in kg/m^3 below the liquid's "

@@ -123,7 +123,7 @@ def refinement_study(levels=None, *, activation: float = 1.0, build=None, patch_
     (['coarse', 'fine'], True)
     """
     if levels is not None and not isinstance(levels, dict):
-        raise ValueError(f"levels must be a dict {{label: max_volume in m^3}} (or None for the default "
+        raise TypeError(f"levels must be a dict {{label: max_volume in m^3}} (or None for the default "
                          f"levels), got {type(levels).__name__}")
     levels = dict(REFINEMENT_LEVELS if levels is None else levels)
     if not levels or not all(isinstance(v, (int, float)) and v > 0 for v in levels.values()):

@@ -148,7 +148,7 @@ def tendon_demands(sim: Simulator, *, samples: int = 32, seed: int = 0, slack: f
     (4, 4, True)
     """
     if not isinstance(sim, Simulator):
-        raise ValueError(f"sim must be a foamlab.Simulator, got {type(sim).__name__}")
+        raise TypeError(f"sim must be a foamlab.Simulator, got {type(sim).__name__}")
     if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 0:
         raise ValueError(f"samples must be a whole number of random poses (0 or more), got {samples!r}")
     if not (isinstance(slack, (int, float)) and math.isfinite(slack) and 0 <= slack < 1):
@@ -244,7 +244,7 @@ def size_servo(demands: TendonDemands, servo, *, safety: float = 2.0, usable: fl
             raise ValueError(f"unknown servo {servo!r}: give one of {', '.join(SERVOS)} or a Servo(...)")
         servo = SERVOS[servo]
     if not isinstance(servo, Servo):
-        raise ValueError(f"servo must be a Servo or one of {', '.join(SERVOS)}, got {type(servo).__name__}")
+        raise TypeError(f"servo must be a Servo or one of {', '.join(SERVOS)}, got {type(servo).__name__}")
     for what, value in (("safety", safety), ("min_radius", min_radius), ("step", step)):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{what} must be a positive number, got {value!r}")

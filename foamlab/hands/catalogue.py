@@ -188,5 +188,5 @@ def get(spec) -> Hand:
             return Hand.load(path)
         raise ValueError(f"unknown hand {text!r}: give a built-in hand ({', '.join(available())}) "
                          f"or the path of a hand file (.json, written by Hand.save)")
-    raise ValueError(f"a hand is a built-in name ({', '.join(available())}), a hand file path or a "
+    raise TypeError(f"a hand is a built-in name ({', '.join(available())}), a hand file path or a "
                      f"foamlab.Hand, got {type(spec).__name__}")

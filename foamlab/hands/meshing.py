@@ -82,7 +82,7 @@ def as_trimesh(surface) -> trimesh.Trimesh:
         if faces.ndim != 2 or faces.shape[1] != 3:
             raise ValueError(f"surface faces must be (m, 3) triangles, got {faces.shape}")
         return trimesh.Trimesh(vertices, faces, process=False)
-    raise ValueError("surface must be a trimesh.Trimesh, a (vertices, faces) pair or an STL/OBJ path, "
+    raise TypeError("surface must be a trimesh.Trimesh, a (vertices, faces) pair or an STL/OBJ path, "
                      f"got {type(surface).__name__}")
 
 

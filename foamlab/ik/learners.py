@@ -380,7 +380,7 @@ class SimulationRefined(_Learner):
     def fit(self, fingertips, activations):
 
         if not isinstance(self.simulator, Simulator):
-            raise ValueError(f"SimulationRefined refines by simulation: its simulator must be a "
+            raise TypeError(f"SimulationRefined refines by simulation: its simulator must be a "
                              f"foamlab.Simulator, got {type(self.simulator).__name__}")
         X, Y = _check_xy(fingertips, activations)
         if not isinstance(self.seed_poses, (int, np.integer)) or self.seed_poses < 0:

@@ -260,7 +260,7 @@ class Hand:
         9
         """
         if not isinstance(routing, Routing):
-            raise ValueError(f"with_routing takes a foamlab.model.routing.Routing, got {type(routing).__name__}")
+            raise TypeError(f"with_routing takes a foamlab.model.routing.Routing, got {type(routing).__name__}")
         if routing.nodes.shape != self.nodes.shape or not np.array_equal(routing.faces, self.faces):
             raise ValueError("this routing belongs to another mesh (its nodes or surface differ); "
                              "build it with Routing.from_hand(hand) on this hand")
@@ -425,7 +425,7 @@ class Hand:
         ((1001, 3), -0.5)
         """
         if not isinstance(loads, dict):
-            raise ValueError(f"loads must be a dict {{fingertip name or node index: (fx, fy, fz) in N}}, "
+            raise TypeError(f"loads must be a dict {{fingertip name or node index: (fx, fy, fz) in N}}, "
                              f"got {type(loads).__name__}")
         forces = np.zeros((self.n_nodes, 3))
         for where, force in loads.items():

@@ -157,7 +157,7 @@ class Routing:
         on those nodes (straight segments, no patch): the same tendons exactly."""
         # a Hand by what it has (the hand module builds routings, so it cannot be imported here)
         if not all(hasattr(hand, a) for a in ("nodes", "faces", "tets", "tendons", "max_contraction")):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         if getattr(hand, "routing", None) is not None:
             return hand.routing.copy()
         r = cls(hand.nodes, hand.faces, hand.tets)

@@ -256,11 +256,11 @@ class Simulator:
                  max_iter: int = 50, strict: bool = False, linear_solver: str = "cholmod",
                  max_tension=None, tendon_slack=None):
         if not isinstance(hand, Hand):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.hand = hand
         self.material = Material.table_i() if material is None else material
         if not isinstance(self.material, Material):
-            raise ValueError(f"material must be a foamlab.Material, got {type(material).__name__}")
+            raise TypeError(f"material must be a foamlab.Material, got {type(material).__name__}")
         self.tendon_stiffness = _positive(tendon_stiffness, "tendon_stiffness", "N/m")
         self.pin_stiffness = _positive(pin_stiffness, "pin_stiffness", "N/m")
         self.force_tol = _positive(force_tol, "force_tol", "N")
@@ -347,7 +347,7 @@ class Simulator:
         True
         """
         if not isinstance(hand, Hand):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         settings = {k: v for k, v in self._settings().items() if k not in _PER_TENDON_SETTINGS}
         unknown = sorted(set(options) - set(_CONSTRUCTOR_SETTINGS) - {"material"})
         if unknown:

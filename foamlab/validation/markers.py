@@ -177,7 +177,7 @@ class MarkerModel:
     def __init__(self, hand: Hand, names, kinds, fingers, positions, *, height=DEFAULT_MARKER_HEIGHT,
                  metadata=None):
         if not isinstance(hand, Hand):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         self.hand = hand
         self.names = [str(n) for n in names]
         self.kinds = [str(k) for k in kinds]

@@ -79,9 +79,9 @@ class HandScene:
                  color: int = FOAM_COLOR, opacity: float = 1.0, max_tension: float | None = None,
                  tip_radius: float = 0.003, offset=(0.0, 0.0, 0.0), height: int = 420):
         if not isinstance(hand, Hand):
-            raise ValueError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"hand must be a foamlab.Hand, got {type(hand).__name__}")
         if view is not None and not isinstance(view, HandView):
-            raise ValueError(f"view must be a foamlab.view.scene.HandView (scenes no longer use a meshcat "
+            raise TypeError(f"view must be a foamlab.view.scene.HandView (scenes no longer use a meshcat "
                              f"server), got {type(view).__name__}; leave it out for a new view")
         self.hand = hand
         self.offset = np.asarray(offset, dtype=float)
@@ -142,7 +142,7 @@ class HandScene:
         """Draw another hand of the same mesh in this scene's place (e.g. after a
         routing edit: the tendons change, the camera stays)."""
         if not isinstance(hand, Hand):
-            raise ValueError(f"set_hand takes a foamlab.Hand, got {type(hand).__name__}")
+            raise TypeError(f"set_hand takes a foamlab.Hand, got {type(hand).__name__}")
         if hand.nodes.shape != self.hand.nodes.shape:
             raise ValueError("set_hand takes a hand of the same mesh; make a new HandScene for another hand")
         self.hand = hand

@@ -101,7 +101,7 @@ def test_thinning_keeps_the_motion_within_the_tolerance():
     assert 2 < len(few.times) < len(t)
     assert np.abs(few.at(t, "linear") - a).max() <= 0.02 + 1e-12
     assert thin(kf, 0.0).times.size == t.size
-    with pytest.raises(ValueError, match="thin needs a foamlab.model.keyframes.Keyframes"):
+    with pytest.raises(TypeError, match="thin needs a foamlab.model.keyframes.Keyframes"):
         thin(list(a), 0.02)
 
 
@@ -141,7 +141,7 @@ def test_bad_input(four_finger, four_finger_sim, tmp_path, panel):
     p = poke(four_finger_sim, "finger1", rest.fingertip("finger1") + [0, 0.002, 0], x0=rest)
     with pytest.raises(ValueError, match="a poke holds the tendons"):
         rec.record(p, t=2.0)
-    with pytest.raises(ValueError, match="a Hand, a Simulator"):
+    with pytest.raises(TypeError, match="a Hand, a Simulator"):
         Recorder(42)
     names = Recorder(["a", "b"])
     with pytest.raises(ValueError, match="not this recorder's"):

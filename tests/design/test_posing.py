@@ -129,11 +129,11 @@ def test_bad_settings_are_refused(four_finger_sim, rest):
         poke(four_finger_sim, "finger1", (0, 0, 0.1), stiffness=-5)
     with pytest.raises(ValueError, match="the target must be three"):
         poke(four_finger_sim, "finger1", (0, 0))
-    with pytest.raises(ValueError, match="x0 must be a PokeResult"):
+    with pytest.raises(TypeError, match="x0 must be a PokeResult"):
         poke(four_finger_sim, "finger1", (0, 0, 0.1), x0=np.zeros(3))
     with pytest.raises(ValueError, match="activations must"):
         poke(four_finger_sim, "finger1", (0, 0, 0.1), activations=np.full(10, 2.0))
-    with pytest.raises(ValueError, match="foamlab.Simulator"):
+    with pytest.raises(TypeError, match="foamlab.Simulator"):
         poke("not a simulator", "finger1", (0, 0, 0.1))
 
 

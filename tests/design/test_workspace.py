@@ -114,7 +114,7 @@ def test_bad_input(full, four_finger_sim):
         sample(four_finger_sim, n=0)
     with pytest.raises(ValueError, match="0 <= low <= high <= 1"):
         sample(four_finger_sim, n=3, low=0.8, high=0.2)
-    with pytest.raises(ValueError, match="foamlab.Simulator"):
+    with pytest.raises(TypeError, match="foamlab.Simulator"):
         sample(four_finger_sim.hand, n=3)
     with pytest.raises(ValueError, match="alpha must be"):
         full.volumes(alpha=-1.0)

@@ -335,7 +335,7 @@ def test_refinement_study_of_a_small_finger_and_bad_levels():
         return foamlab.Hand.from_arrays(nodes, tets, pins=np.nonzero(nodes[:, 2] < 1e-9)[0],
                                         tendons={"tip_flexor": flexor},
                                         fingertips={"tip": np.nonzero(nodes[:, 2] > 0.0799)[0]})
-    with pytest.raises(ValueError, match="levels must be a dict"):
+    with pytest.raises(TypeError, match="levels must be a dict"):
         refinement_study(build(1e-7))              # a hand where the levels go
     study = refinement_study({"coarse": 4e-7, "fine": 1e-7}, build=build)
     assert study["reference"] == "fine" and study["converged"]

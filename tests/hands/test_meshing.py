@@ -51,7 +51,7 @@ def test_nan_and_missing_inputs_are_reported(tmp_path):
         check_surface((v, mesh.faces))
     with pytest.raises(ValueError, match="does not exist"):
         check_surface(tmp_path / "nope.stl")
-    with pytest.raises(ValueError, match="must be a trimesh"):
+    with pytest.raises(TypeError, match="must be a trimesh"):
         check_surface(42)
 
 

@@ -66,7 +66,7 @@ def test_unfitted_and_bad_input_errors():
         learners.LocalLinear(ridge=-1.0).fit(X, Y)
     with pytest.raises(ValueError, match="alphas must be regularisation strengths > 0"):
         learners.Ridge(alphas=-1.0).fit(X, Y)
-    with pytest.raises(ValueError, match="must be a foamlab.Simulator, got NoneType"):
+    with pytest.raises(TypeError, match="must be a foamlab.Simulator, got NoneType"):
         learners.SimulationRefined(None).fit(X, Y)
 
 

@@ -399,7 +399,7 @@ def test_bad_servo_settings_are_refused_before_any_motor_is_touched():
     with DynamixelEmulator(ids=[1, 2]) as emu:
         with pytest.raises(ValueError, match="the calibration has 3 tendons, the servos 2"):
             DynamixelServos(emu.port, ids=[1, 2], calibration=cal3)
-        with pytest.raises(ValueError, match="TendonCalibration.load"):
+        with pytest.raises(TypeError, match="TendonCalibration.load"):
             DynamixelServos(emu.port, ids=[1, 2], calibration="tendons.json")
         with pytest.raises(ValueError, match="max_rate"):
             DynamixelServos(emu.port, ids=[1, 2], max_rate=0)

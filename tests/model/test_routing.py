@@ -275,7 +275,7 @@ def test_copy_tendon_rotates_and_refuses_a_reflection(four_finger):
 
 
 def test_from_hand_refuses_what_is_no_hand():
-    with pytest.raises(ValueError, match="hand must be a foamlab.Hand, got NoneType"):
+    with pytest.raises(TypeError, match="hand must be a foamlab.Hand, got NoneType"):
         Routing.from_hand(None)
 
 

@@ -428,15 +428,15 @@ def test_bad_forces_and_starts(four_finger_sim):
             sim.solve(a, max_iter=bad)
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    (dict(tendon_stiffness=-1), "tendon_stiffness"),
-    (dict(pin_stiffness=0), "pin_stiffness"),
-    (dict(gravity=(0, 9.81)), "gravity"),
-    (dict(linear_solver="magic"), "linear_solver"),
-    (dict(material="foam"), "Material"),
+@pytest.mark.parametrize("kwargs, word, error", [
+    (dict(tendon_stiffness=-1), "tendon_stiffness", ValueError),
+    (dict(pin_stiffness=0), "pin_stiffness", ValueError),
+    (dict(gravity=(0, 9.81)), "gravity", ValueError),
+    (dict(linear_solver="magic"), "linear_solver", ValueError),
+    (dict(material="foam"), "Material", TypeError),
 ])
-def test_bad_simulator_settings(finger, kwargs, word):
-    with pytest.raises(ValueError, match=word):
+def test_bad_simulator_settings(finger, kwargs, word, error):
+    with pytest.raises(error, match=word):
         Simulator(finger, **kwargs)
 
 
@@ -673,7 +673,7 @@ def test_with_hand_refuses_unknown_options_and_takes_the_new_hands_tendons(four_
     sim = Simulator(four_finger, force_tol=1e-6, max_tension=30.0)
     with pytest.raises(TypeError, match="unknown option"):
         sim.with_hand(four_finger, force_tolerance=1e-6)
-    with pytest.raises(ValueError, match="foamlab.Hand"):
+    with pytest.raises(TypeError, match="foamlab.Hand"):
         sim.with_hand("four_finger")
     other = sim.with_hand(finger)                       # another mesh: computed afresh
     assert other._mesh is not sim._mesh and other.force_tol == 1e-6

@@ -64,7 +64,7 @@ def test_bad_input_is_reported(four_finger):
         scene.update(None)
     with pytest.raises(ValueError, match="tensions"):
         scene.update(four_finger.nodes, tensions=[1.0])
-    with pytest.raises(ValueError, match="meshcat server"):
+    with pytest.raises(TypeError, match="meshcat server"):
         HandScene(four_finger, view=object())
     with pytest.raises(ValueError, match="another prefix"):
         HandScene(four_finger, view=scene.view)

@@ -141,7 +141,7 @@ class _TendonServos:
     def _check_settings(n_tendons, calibration, max_rate):
         """Checked by every backend before it opens its port or enables a motor."""
         if calibration is not None and not isinstance(calibration, TendonCalibration):
-            raise ValueError(f"calibration must be a TendonCalibration (TendonCalibration.load(path) reads "
+            raise TypeError(f"calibration must be a TendonCalibration (TendonCalibration.load(path) reads "
                              f"a saved one), got {type(calibration).__name__}")
         if calibration is not None and calibration.n_tendons != n_tendons:
             raise ValueError(f"the calibration has {calibration.n_tendons} tendons, the servos "
