@@ -4,6 +4,7 @@ widget callbacks that say when they fail."""
 from __future__ import annotations
 
 import argparse
+import html
 import importlib.util
 import json
 import math
@@ -13,7 +14,6 @@ import stat
 import time
 from contextlib import contextmanager
 from pathlib import Path
-import html
 
 import numpy as np
 

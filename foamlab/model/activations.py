@@ -63,20 +63,22 @@ length, 1 pulls it to its maximum contraction: row 1, tendon 1 has -0.1
     if a is not None and a.ndim == ndim and n_tendons is None:
         n_tendons = a.shape[-1]
 
-    count = "" if n_tendons is None else f"{n_tendons} "
-    rows = " (per row)" if ndim == 2 else ""
-    listed = ""
-    if names:
-        shown = ", ".join(names[:12]) + (", ..." if len(names) > 12 else "")
-        listed = f", one per tendon ({shown})"
-    rule = (f"{what} must be {count}numbers in [0, 1]{rows}{listed}; 0 leaves a tendon at its rest "
-            f"length, 1 pulls it to its maximum contraction")
+    def rule() -> str:
+        # the message's common start, made only for a message (the check runs every solve)
+        count = "" if n_tendons is None else f"{n_tendons} "
+        rows = " (per row)" if ndim == 2 else ""
+        listed = ""
+        if names:
+            shown = ", ".join(names[:12]) + (", ..." if len(names) > 12 else "")
+            listed = f", one per tendon ({shown})"
+        return (f"{what} must be {count}numbers in [0, 1]{rows}{listed}; 0 leaves a tendon at its rest "
+                f"length, 1 pulls it to its maximum contraction")
 
     if a is None:
-        raise TypeError(f"{rule}: got {type(values).__name__} {values!r:.80}")
+        raise TypeError(f"{rule()}: got {type(values).__name__} {values!r:.80}")
     if a.ndim != ndim or (n_tendons is not None and a.shape[-1] != n_tendons):
         got = f"{a.size} numbers" if a.ndim == 1 else f"an array of shape {a.shape}"
-        raise ValueError(f"{rule}: got {got}")
+        raise ValueError(f"{rule()}: got {got}")
     table = a.reshape(-1, a.shape[-1]) if a.size else a.reshape(0, a.shape[-1])
 
     def where(r, i):
@@ -86,10 +88,10 @@ length, 1 pulls it to its maximum contraction: row 1, tendon 1 has -0.1
     bad = ~np.isfinite(table)
     if bad.any():
         r, i = np.argwhere(bad)[0]
-        raise ValueError(f"{rule}: got NaN or infinity ({where(r, i)} has {table[r, i]}; "
+        raise ValueError(f"{rule()}: got NaN or infinity ({where(r, i)} has {table[r, i]}; "
                          f"{int(bad.sum())} such value{'s' if bad.sum() > 1 else ''} in all)")
     out = (table < 0) | (table > 1)
     if out.any():
         r, i = np.argwhere(out)[0]
-        raise ValueError(f"{rule}: {where(r, i)} has {table[r, i]:g}")
+        raise ValueError(f"{rule()}: {where(r, i)} has {table[r, i]:g}")
     return a

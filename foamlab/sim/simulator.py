@@ -15,6 +15,7 @@ converge fast.
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -174,13 +175,14 @@ class _Pattern:
     @property
     def coo_rows(self) -> np.ndarray:
         """Row of every entry: element blocks, tendon blocks, then the diagonal."""
-        return self._coo()[0]
+        return self._coo_pair[0]
 
     @property
     def coo_cols(self) -> np.ndarray:
-        return self._coo()[1]
+        return self._coo_pair[1]
 
-    def _coo(self):
+    @functools.cached_property
+    def _coo_pair(self):
         blocks = [_block_indices(self._mesh.tets)] + [_block_indices(u[None, :]) for u in self._unions]
         diag = np.arange(self.n_dof)
         blocks.append((diag, diag))
